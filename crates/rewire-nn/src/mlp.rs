@@ -1,0 +1,268 @@
+//! A plain multi-layer perceptron.
+//!
+//! Parameter names are checkpoint keys and therefore API: under the [`VarBuilder`] prefix the
+//! caller gives, hidden layer `i` is `fc{i}.weight` / `fc{i}.bias` and the output layer is
+//! `out.weight` / `out.bias` (weights are `[out, in]`, as in candle's and PyTorch's `Linear`).
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// The nonlinearity between hidden layers (none after the output layer).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// `tanh`: the usual choice for PPO on MuJoCo.
+    #[default]
+    Tanh,
+    /// `max(x, 0)`: the usual choice for DQN.
+    Relu,
+}
+
+impl Activation {
+    /// Applies the nonlinearity to a tensor.
+    pub fn apply(self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Activation::Tanh => xs.tanh(),
+            Activation::Relu => xs.relu(),
+        }
+    }
+
+    /// Applies the nonlinearity to one value.
+    pub fn apply_scalar(self, x: f32) -> f32 {
+        match self {
+            Activation::Tanh => x.tanh(),
+            Activation::Relu => x.max(0.0),
+        }
+    }
+
+    /// The orthogonal-init gain PyTorch recommends for this nonlinearity (√2 for ReLU, 5/3
+    /// for tanh; CleanRL uses √2 for both, which is what [`crate::init`] callers usually pass).
+    pub fn gain(self) -> f64 {
+        match self {
+            Activation::Tanh => 5.0 / 3.0,
+            Activation::Relu => std::f64::consts::SQRT_2,
+        }
+    }
+}
+
+impl std::str::FromStr for Activation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "tanh" => Ok(Activation::Tanh),
+            "relu" => Ok(Activation::Relu),
+            other => Err(format!(
+                "unknown activation {other:?} (expected tanh or relu)"
+            )),
+        }
+    }
+}
+
+/// A multi-layer perceptron `in → hidden[0] → … → hidden[n-1] → out`, with `activation`
+/// after every hidden layer and nothing after the output layer.
+///
+/// Built from a [`VarBuilder`], so its parameters live in whatever [`candle_nn::VarMap`] backs
+/// that builder (trainable, saved and loaded with the map) or in a loaded safetensors file.
+/// Initialisation is candle's default (Kaiming normal weights, uniform biases); call
+/// [`crate::init::orthogonal_mlp`] afterwards for orthogonal init.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+impl Mlp {
+    /// Creates (or loads, depending on `vb`) an MLP with the given layer sizes.
+    pub fn new(
+        in_dim: usize,
+        hidden: &[usize],
+        out_dim: usize,
+        activation: Activation,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        let mut layers = Vec::with_capacity(hidden.len() + 1);
+        let mut fan_in = in_dim;
+        for (i, &width) in hidden.iter().enumerate() {
+            layers.push(candle_nn::linear(fan_in, width, vb.pp(format!("fc{i}")))?);
+            fan_in = width;
+        }
+        layers.push(candle_nn::linear(fan_in, out_dim, vb.pp("out"))?);
+        Ok(Mlp {
+            layers,
+            activation,
+            in_dim,
+            out_dim,
+        })
+    }
+
+    /// The names of the layers, in order, relative to the builder's prefix: `fc0`, …, `out`.
+    pub fn layer_names(hidden_layers: usize) -> Vec<String> {
+        (0..hidden_layers)
+            .map(|i| format!("fc{i}"))
+            .chain(std::iter::once("out".to_string()))
+            .collect()
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// The hidden-layer nonlinearity.
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    /// The linear layers, in order (the last one is the output layer).
+    pub fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
+    /// Copies the current weights into a [`PlainMlp`] for fast small-batch inference.
+    pub fn snapshot(&self) -> candle_core::Result<PlainMlp> {
+        let mut layers = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            let (out, inp) = layer.weight().dims2()?;
+            let weight = layer.weight().flatten_all()?.to_vec1::<f32>()?;
+            let bias = match layer.bias() {
+                Some(b) => b.to_vec1::<f32>()?,
+                None => vec![0.0; out],
+            };
+            layers.push(PlainLinear {
+                weight,
+                bias,
+                in_dim: inp,
+                out_dim: out,
+            });
+        }
+        Ok(PlainMlp {
+            layers,
+            activation: self.activation,
+        })
+    }
+}
+
+impl Module for Mlp {
+    /// `xs` is `[batch, in]` (or `[in]`); the result is `[batch, out]` (or `[out]`).
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let last = self.layers.len() - 1;
+        let mut h = xs.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i < last {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct PlainLinear {
+    /// Row-major `[out, in]`.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+/// A frozen copy of an [`Mlp`] evaluated with plain loops over `Vec<f32>`: no tensor
+/// allocation, no dispatch. For batch sizes of one to a few dozen (acting in the environment,
+/// the proxy's per-transition π_n) this is several times faster than candle.
+#[derive(Debug, Clone)]
+pub struct PlainMlp {
+    layers: Vec<PlainLinear>,
+    activation: Activation,
+}
+
+impl PlainMlp {
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.layers[0].in_dim
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.layers[self.layers.len() - 1].out_dim
+    }
+
+    /// Forward pass of `batch = xs.len() / in_dim` rows; returns `batch × out_dim` values.
+    pub fn forward(&self, xs: &[f32]) -> Vec<f32> {
+        let in_dim = self.in_dim();
+        assert_eq!(
+            xs.len() % in_dim,
+            0,
+            "input length is not a multiple of in_dim"
+        );
+        let batch = xs.len() / in_dim;
+        let mut h = xs.to_vec();
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let mut next = vec![0.0f32; batch * layer.out_dim];
+            for b in 0..batch {
+                let x = &h[b * layer.in_dim..(b + 1) * layer.in_dim];
+                let y = &mut next[b * layer.out_dim..(b + 1) * layer.out_dim];
+                for (o, yo) in y.iter_mut().enumerate() {
+                    let w = &layer.weight[o * layer.in_dim..(o + 1) * layer.in_dim];
+                    let mut acc = layer.bias[o];
+                    for (wi, xi) in w.iter().zip(x) {
+                        acc += wi * xi;
+                    }
+                    *yo = if l < last {
+                        self.activation.apply_scalar(acc)
+                    } else {
+                        acc
+                    };
+                }
+            }
+            h = next;
+        }
+        h
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn shapes_names_and_plain_forward_agree() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let mlp = Mlp::new(3, &[8, 5], 2, Activation::Tanh, vb.pp("q")).unwrap();
+        let mut names: Vec<String> = varmap.data().lock().unwrap().keys().cloned().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "q.fc0.bias",
+                "q.fc0.weight",
+                "q.fc1.bias",
+                "q.fc1.weight",
+                "q.out.bias",
+                "q.out.weight"
+            ]
+        );
+        let xs = Tensor::new(&[[0.1f32, -0.2, 0.3], [1.0, 2.0, -3.0]], &Device::Cpu).unwrap();
+        let ys = mlp.forward(&xs).unwrap();
+        assert_eq!(ys.dims(), &[2, 2]);
+        let want = ys.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = mlp
+            .snapshot()
+            .unwrap()
+            .forward(&[0.1, -0.2, 0.3, 1.0, 2.0, -3.0]);
+        for (a, b) in want.iter().zip(&got) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+}
