@@ -165,7 +165,9 @@ pub enum Actions {
 impl Actions {
     fn into_proto(self, num_envs: usize) -> pb::Step {
         let actions = match self {
-            Actions::Discrete(values) => pb::step::Actions::Discrete(pb::DiscreteActions { values }),
+            Actions::Discrete(values) => {
+                pb::step::Actions::Discrete(pb::DiscreteActions { values })
+            }
             Actions::Continuous(data) => {
                 let per_env = data.len().checked_div(num_envs).unwrap_or(0) as u32;
                 pb::step::Actions::Continuous(pb::Tensor {
@@ -244,23 +246,28 @@ fn entries(pairs: Vec<(u32, f64)>) -> Vec<pb::StateEntry> {
         .collect()
 }
 
-/// Opens a gRPC channel to an Env server with rewire's transport settings.
-pub async fn connect(endpoint: &str) -> Result<Channel> {
-    let bad_endpoint = |source| Error::Endpoint {
-        endpoint: endpoint.to_string(),
-        source,
-    };
-    Endpoint::from_shared(endpoint.to_string())
-        .map_err(bad_endpoint)?
+/// An endpoint to an Env server with rewire's transport settings (timeouts, keepalive, no Nagle).
+pub fn endpoint(endpoint: &str) -> Result<Endpoint> {
+    let endpoint =
+        Endpoint::from_shared(endpoint.to_string()).map_err(|source| Error::Endpoint {
+            endpoint: endpoint.to_string(),
+            source,
+        })?;
+    Ok(endpoint
         .connect_timeout(CONNECT_TIMEOUT)
         .tcp_nodelay(true)
         .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
         .keep_alive_timeout(KEEPALIVE_TIMEOUT)
-        .keep_alive_while_idle(true)
+        .keep_alive_while_idle(true))
+}
+
+/// Opens a gRPC channel to an Env server with rewire's transport settings.
+pub async fn connect(address: &str) -> Result<Channel> {
+    endpoint(address)?
         .connect()
         .await
         .map_err(|source| Error::Connect {
-            endpoint: endpoint.to_string(),
+            endpoint: address.to_string(),
             source,
         })
 }
@@ -372,9 +379,10 @@ impl EnvSession {
         };
         if self.requests.send(request).await.is_err() {
             // The stream is gone; its status (if any) is the real answer.
-            return self.receive().await.and(Err(Error::Protocol(
-                "server closed the session".into(),
-            )));
+            return self
+                .receive()
+                .await
+                .and(Err(Error::Protocol("server closed the session".into())));
         }
         self.receive().await
     }
@@ -443,6 +451,7 @@ impl BlockingEnvSession {
 
     /// See [`EnvSession::set_state`].
     pub fn set_state(&mut self, env_index: u32, state: StateOverride) -> Result<Vec<f32>> {
-        self.runtime.block_on(self.session.set_state(env_index, state))
+        self.runtime
+            .block_on(self.session.set_state(env_index, state))
     }
 }

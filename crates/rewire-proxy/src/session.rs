@@ -1,0 +1,354 @@
+//! One agent session through the proxy: two pumps and the transition assembly between them.
+//!
+//! The session task reads the agent's Make, opens the matching upstream session, and forwards
+//! the Spec. Then a request pump (agent → upstream) validates and forwards requests and queues
+//! what each one expects back; the response pump (upstream → agent) takes the queue in order,
+//! assembles every env's transition (s, a, r, s') from the last observation handed to the agent,
+//! its action and the upstream result, asks the [`RewardHook`] for the reward to forward, and
+//! sends the result on. A rejected request is queued too, so its error reaches the agent after
+//! every answer to the requests before it.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use rewire_proto::v1::{
+    env_client::EnvClient, env_request::Request, env_response::Response, EnvRequest, EnvResponse,
+    Spec, StepResult,
+};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Status, Streaming};
+
+use crate::hook::{ActionRef, RewardHook, Transition};
+use crate::validate::{ActionCheck, Actions};
+
+/// How long opening an upstream session may take before the agent gets UNAVAILABLE.
+const UPSTREAM_OPEN_TIMEOUT: Duration = Duration::from_secs(5);
+/// Requests forwarded but not yet answered, per session (bounds memory for pipelining agents).
+const MAX_IN_FLIGHT: usize = 64;
+
+/// What a session needs from the proxy.
+pub(crate) struct SessionContext {
+    pub id: u64,
+    pub upstream: Channel,
+    pub hook: Arc<dyn RewardHook>,
+}
+
+/// What the response pump expects for each forwarded request, or the error to answer instead.
+enum Pending {
+    Reset,
+    Step(Actions),
+    SetState(u32),
+    Reject(Status),
+}
+
+/// Runs one session to its end; errors end the agent's stream with their status.
+pub(crate) async fn run(
+    ctx: SessionContext,
+    inbound: Streaming<EnvRequest>,
+    downstream: mpsc::Sender<Result<EnvResponse, Status>>,
+) {
+    if let Err(status) = drive(ctx, inbound, &downstream).await {
+        tracing::debug!(code = ?status.code(), message = status.message(), "session ended");
+        // The agent may be gone already; then there is no one left to tell.
+        let _ = downstream.send(Err(status)).await;
+    }
+}
+
+async fn drive(
+    ctx: SessionContext,
+    mut inbound: Streaming<EnvRequest>,
+    downstream: &mpsc::Sender<Result<EnvResponse, Status>>,
+) -> Result<(), Status> {
+    let make = match inbound.message().await? {
+        Some(EnvRequest {
+            request: Some(Request::Make(make)),
+        }) => make,
+        Some(_) => {
+            return Err(Status::failed_precondition(
+                "the first request of a session must be Make",
+            ))
+        }
+        None => return Ok(()),
+    };
+    tracing::info!(session = ctx.id, env = %make.env_id, num_envs = make.num_envs, "session opened");
+
+    let (upstream_tx, upstream_rx) = mpsc::channel(MAX_IN_FLIGHT);
+    // Make is queued before the call: a server may hold its headers until it has a request.
+    let _ = upstream_tx
+        .send(EnvRequest {
+            request: Some(Request::Make(make)),
+        })
+        .await;
+    let mut client = EnvClient::new(ctx.upstream.clone())
+        .max_decoding_message_size(rewire_client::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(rewire_client::MAX_MESSAGE_BYTES);
+    let call = client.session(ReceiverStream::new(upstream_rx));
+    let mut upstream = tokio::time::timeout(UPSTREAM_OPEN_TIMEOUT, call)
+        .await
+        .map_err(|_| Status::unavailable("upstream envserver did not answer in time"))?
+        .map_err(upstream_status)?
+        .into_inner();
+    let spec = match next_upstream(&mut upstream).await? {
+        Response::Spec(spec) => spec,
+        other => return Err(mismatch("Spec", &other)),
+    };
+    let mut envs = EnvStates::new(&spec)?;
+    let check = ActionCheck::from_spec(&spec)?;
+    if downstream
+        .send(Ok(response(Response::Spec(spec))))
+        .await
+        .is_err()
+    {
+        return Ok(());
+    }
+
+    let (pending_tx, pending_rx) = mpsc::channel(MAX_IN_FLIGHT);
+    tokio::spawn(pump_requests(inbound, upstream_tx, pending_tx, check));
+    pump_responses(&ctx, upstream, pending_rx, downstream, &mut envs).await
+}
+
+/// Agent → upstream: validates, forwards, and queues what to expect back.
+async fn pump_requests(
+    mut inbound: Streaming<EnvRequest>,
+    upstream: mpsc::Sender<EnvRequest>,
+    pending: mpsc::Sender<Pending>,
+    check: ActionCheck,
+) {
+    let mut was_reset = false;
+    loop {
+        let request = match inbound.message().await {
+            Ok(Some(request)) => request,
+            // The agent half-closed: dropping `upstream` half-closes the upstream session too.
+            Ok(None) => return,
+            Err(status) => {
+                tracing::debug!(message = status.message(), "agent stream broke");
+                return;
+            }
+        };
+        let expected = match classify(&request, &check, was_reset) {
+            Ok(expected) => expected,
+            Err(status) => {
+                let _ = pending.send(Pending::Reject(status)).await;
+                return;
+            }
+        };
+        was_reset |= matches!(expected, Pending::Reset);
+        if pending.send(expected).await.is_err() || upstream.send(request).await.is_err() {
+            return;
+        }
+    }
+}
+
+fn classify(request: &EnvRequest, check: &ActionCheck, was_reset: bool) -> Result<Pending, Status> {
+    match &request.request {
+        Some(Request::Make(_)) => Err(Status::failed_precondition(
+            "this session already has an environment: Make may come only once",
+        )),
+        Some(Request::Reset(_)) => Ok(Pending::Reset),
+        Some(Request::Step(_)) | Some(Request::SetState(_)) if !was_reset => {
+            Err(Status::failed_precondition("call Reset first"))
+        }
+        Some(Request::Step(step)) => Ok(Pending::Step(check.check(step)?)),
+        Some(Request::SetState(set_state)) => {
+            check.check_env_index(set_state.env_index)?;
+            Ok(Pending::SetState(set_state.env_index))
+        }
+        None => Err(Status::invalid_argument("empty request")),
+    }
+}
+
+/// Upstream → agent: answers the queued requests in order, rewriting step rewards.
+async fn pump_responses(
+    ctx: &SessionContext,
+    mut upstream: Streaming<EnvResponse>,
+    mut pending: mpsc::Receiver<Pending>,
+    downstream: &mpsc::Sender<Result<EnvResponse, Status>>,
+    envs: &mut EnvStates,
+) -> Result<(), Status> {
+    while let Some(expected) = pending.recv().await {
+        let answer =
+            match expected {
+                Pending::Reject(status) => return Err(status),
+                expected => next_upstream(&mut upstream).await.and_then(|answer| {
+                    match (expected, answer) {
+                        (Pending::Reset, Response::Reset(reset)) => {
+                            envs.reset(reset.obs.as_ref().map(|t| &t.data[..]).unwrap_or(&[]))?;
+                            Ok(Response::Reset(reset))
+                        }
+                        (Pending::Step(actions), Response::Step(mut result)) => {
+                            envs.step(ctx, &actions, &mut result)?;
+                            Ok(Response::Step(result))
+                        }
+                        (Pending::SetState(index), Response::SetState(result)) => {
+                            envs.set_state(index as usize, &result.obs)?;
+                            Ok(Response::SetState(result))
+                        }
+                        (_, other) => Err(mismatch("the answer to the agent's request", &other)),
+                    }
+                })?,
+            };
+        if downstream.send(Ok(response(answer))).await.is_err() {
+            return Ok(()); // the agent is gone
+        }
+    }
+    Ok(())
+}
+
+/// Per-env state the proxy needs to assemble transitions: the observation last handed to the
+/// agent (s of the next transition) and the step index within the episode.
+struct EnvStates {
+    num_envs: usize,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    t: Vec<u64>,
+}
+
+impl EnvStates {
+    fn new(spec: &Spec) -> Result<Self, Status> {
+        let obs_dim = match spec
+            .observation_space
+            .as_ref()
+            .and_then(|s| s.kind.as_ref())
+        {
+            Some(rewire_proto::v1::space::Kind::Box(b)) => {
+                b.shape.iter().map(|&d| d as usize).product()
+            }
+            Some(rewire_proto::v1::space::Kind::Discrete(_)) => 1,
+            None => return Err(Status::internal("upstream Spec has no observation space")),
+        };
+        let num_envs = spec.num_envs as usize;
+        Ok(EnvStates {
+            num_envs,
+            obs_dim,
+            obs: vec![0.0; num_envs * obs_dim],
+            t: vec![0; num_envs],
+        })
+    }
+
+    fn reset(&mut self, obs: &[f32]) -> Result<(), Status> {
+        self.expect_len("ResetResult.obs", obs.len(), self.obs.len())?;
+        self.obs.copy_from_slice(obs);
+        self.t.fill(0);
+        Ok(())
+    }
+
+    fn set_state(&mut self, index: usize, obs: &[f32]) -> Result<(), Status> {
+        self.expect_len("SetStateResult.obs", obs.len(), self.obs_dim)?;
+        self.obs[index * self.obs_dim..(index + 1) * self.obs_dim].copy_from_slice(obs);
+        Ok(())
+    }
+
+    fn step(
+        &mut self,
+        ctx: &SessionContext,
+        actions: &Actions,
+        result: &mut StepResult,
+    ) -> Result<(), Status> {
+        let n = self.num_envs;
+        let next_obs = result.obs.take().unwrap_or_default();
+        self.expect_len("StepResult.obs", next_obs.data.len(), self.obs.len())?;
+        self.expect_len("StepResult.reward", result.reward.len(), n)?;
+        self.expect_len("StepResult.terminated", result.terminated.len(), n)?;
+        self.expect_len("StepResult.truncated", result.truncated.len(), n)?;
+        let d = self.obs_dim;
+        for f in &result.final_obs {
+            if f.env_index as usize >= n || f.obs.len() != d {
+                return Err(Status::internal("upstream sent a malformed final_obs"));
+            }
+        }
+        for env in 0..n {
+            let next = result
+                .final_obs
+                .iter()
+                .find(|f| f.env_index as usize == env)
+                .map(|f| &f.obs[..])
+                .unwrap_or(&next_obs.data[env * d..(env + 1) * d]);
+            let transition = Transition {
+                session: ctx.id,
+                env,
+                t: self.t[env],
+                obs: &self.obs[env * d..(env + 1) * d],
+                action: actions.get(env),
+                reward: result.reward[env],
+                next_obs: next,
+                terminated: result.terminated[env],
+                truncated: result.truncated[env],
+            };
+            result.reward[env] = ctx.hook.forward_reward(&transition);
+            let done = result.terminated[env] || result.truncated[env];
+            self.t[env] = if done { 0 } else { self.t[env] + 1 };
+        }
+        self.obs.copy_from_slice(&next_obs.data);
+        result.obs = Some(next_obs);
+        Ok(())
+    }
+
+    fn expect_len(&self, what: &str, got: usize, want: usize) -> Result<(), Status> {
+        if got == want {
+            Ok(())
+        } else {
+            Err(Status::internal(format!(
+                "upstream sent {got} entries in {what}, expected {want}"
+            )))
+        }
+    }
+}
+
+impl Actions {
+    fn get(&self, env: usize) -> ActionRef<'_> {
+        match self {
+            Actions::Discrete(values) => ActionRef::Discrete(values[env]),
+            Actions::Continuous { data, dim } => {
+                ActionRef::Continuous(&data[env * dim..(env + 1) * dim])
+            }
+        }
+    }
+}
+
+async fn next_upstream(upstream: &mut Streaming<EnvResponse>) -> Result<Response, Status> {
+    match upstream.message().await {
+        Ok(Some(EnvResponse {
+            response: Some(answer),
+        })) => Ok(answer),
+        Ok(Some(_)) => Err(Status::internal("upstream sent an empty response")),
+        Ok(None) => Err(Status::unavailable(
+            "upstream envserver closed the session without a status",
+        )),
+        Err(status) => Err(upstream_status(status)),
+    }
+}
+
+/// Statuses the envserver chose pass through unchanged; a broken connection becomes
+/// UNAVAILABLE, which is what it means to the agent.
+fn upstream_status(status: Status) -> Status {
+    let transport_failure = matches!(
+        status.code(),
+        tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled
+    ) && std::error::Error::source(&status).is_some();
+    if transport_failure || status.code() == tonic::Code::Unavailable {
+        Status::unavailable(format!(
+            "upstream envserver unavailable: {}",
+            status.message()
+        ))
+    } else {
+        status
+    }
+}
+
+fn mismatch(wanted: &str, got: &Response) -> Status {
+    let got = match got {
+        Response::Spec(_) => "Spec",
+        Response::Reset(_) => "ResetResult",
+        Response::Step(_) => "StepResult",
+        Response::SetState(_) => "SetStateResult",
+    };
+    Status::internal(format!("upstream answered {got}, expected {wanted}"))
+}
+
+fn response(answer: Response) -> EnvResponse {
+    EnvResponse {
+        response: Some(answer),
+    }
+}

@@ -1,0 +1,379 @@
+//! The proxy against the real envserver over real gRPC: passthrough changes nothing, the hook
+//! sees every transition right, and bad input gets the right status without taking anything down.
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use rewire_client::{Actions, EnvSession, StepBatch};
+use rewire_proto::v1::{self as pb, env_client::EnvClient, env_request::Request};
+use rewire_proxy::{ActionRef, Passthrough, ProxyConfig, RewardHook, Transition};
+use rewire_testkit::EnvServer;
+use tokio::sync::oneshot;
+use tonic::Code;
+
+struct Proxy {
+    addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Proxy {
+    async fn start(upstream: &str, hook: Arc<dyn RewardHook>) -> Proxy {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop, stopped) = oneshot::channel();
+        let config = ProxyConfig {
+            upstream: upstream.to_string(),
+        };
+        let task = tokio::spawn(async move {
+            rewire_proxy::run(listener, config, hook, async {
+                let _ = stopped.await;
+            })
+            .await
+            .unwrap();
+        });
+        Proxy {
+            addr,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+impl Drop for Proxy {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.abort();
+    }
+}
+
+fn deterministic_actions(spec: &rewire_client::EnvSpec, step: usize) -> Actions {
+    let n = spec.num_envs;
+    match &spec.action_space {
+        rewire_client::Space::Discrete { n: count, .. } => Actions::Discrete(
+            (0..n)
+                .map(|i| ((step * 7 + i * 3) % *count as usize) as i64)
+                .collect(),
+        ),
+        rewire_client::Space::Box { low, .. } => Actions::Continuous(
+            (0..n * low.len())
+                .map(|k| (((step * 13 + k * 5) % 21) as f32 / 10.0 - 1.0).clamp(-1.0, 1.0))
+                .collect(),
+        ),
+    }
+}
+
+async fn trajectory(endpoint: &str, env: &str, num_envs: u32, steps: usize) -> Vec<StepBatch> {
+    let mut session = EnvSession::connect(endpoint, env, num_envs, Default::default())
+        .await
+        .unwrap();
+    session.reset(Some(42)).await.unwrap();
+    let mut batches = Vec::new();
+    for step in 0..steps {
+        let actions = deterministic_actions(session.spec(), step);
+        batches.push(session.step(actions).await.unwrap());
+    }
+    batches
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passthrough_changes_nothing() {
+    let server = EnvServer::start();
+    let proxy = Proxy::start(&server.url(), Arc::new(Passthrough)).await;
+    for (env, num_envs, steps) in [("CartPole-v1", 4, 300), ("Hopper-v5", 2, 150)] {
+        let direct = trajectory(&server.url(), env, num_envs, steps).await;
+        let proxied = trajectory(&proxy.url(), env, num_envs, steps).await;
+        assert_eq!(direct, proxied, "{env}: the proxy changed the stream");
+        assert!(
+            direct.iter().any(|b| !b.final_obs.is_empty()),
+            "{env}: no episode ended, the test proves little"
+        );
+    }
+}
+
+/// Records every transition and doubles every reward.
+#[derive(Default)]
+struct Recorder {
+    seen: Mutex<Vec<(usize, u64, Vec<f32>, i64, f64, Vec<f32>, bool)>>,
+}
+
+impl RewardHook for Recorder {
+    fn forward_reward(&self, t: &Transition<'_>) -> f64 {
+        let action = match t.action {
+            ActionRef::Discrete(a) => a,
+            ActionRef::Continuous(_) => panic!("CartPole has discrete actions"),
+        };
+        self.seen.lock().unwrap().push((
+            t.env,
+            t.t,
+            t.obs.to_vec(),
+            action,
+            t.reward,
+            t.next_obs.to_vec(),
+            t.terminated || t.truncated,
+        ));
+        2.0 * t.reward
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hook_sees_each_transition_with_final_obs_and_rewrites_rewards() {
+    let server = EnvServer::start();
+    let recorder = Arc::new(Recorder::default());
+    let proxy = Proxy::start(&server.url(), recorder.clone()).await;
+    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 3, Default::default())
+        .await
+        .unwrap();
+    let mut obs = session.reset(Some(1)).await.unwrap();
+    let mut expected = Vec::new();
+    let mut t = [0u64; 3];
+    for step in 0..120 {
+        let actions = deterministic_actions(session.spec(), step);
+        let Actions::Discrete(values) = actions.clone() else {
+            unreachable!()
+        };
+        let batch = session.step(actions).await.unwrap();
+        for env in 0..3 {
+            let s = obs[env * 4..(env + 1) * 4].to_vec();
+            let s_next = batch.next_obs(env, 4).to_vec();
+            assert_eq!(
+                batch.reward[env], 2.0,
+                "the agent gets the rewritten reward"
+            );
+            expected.push((env, t[env], s, values[env], 1.0, s_next, batch.done(env)));
+            t[env] = if batch.done(env) { 0 } else { t[env] + 1 };
+        }
+        obs = batch.obs;
+    }
+    let seen = recorder.seen.lock().unwrap();
+    assert_eq!(*seen, expected);
+    assert!(
+        seen.iter().any(|tr| tr.6),
+        "no episode ended: final_obs untested"
+    );
+}
+
+/// Sends `requests` on one raw stream and returns the responses and the final status.
+async fn raw_session(endpoint: &str, requests: Vec<Request>) -> (usize, Option<tonic::Status>) {
+    let mut client = EnvClient::connect(endpoint.to_string()).await.unwrap();
+    let outbound = futures::stream::iter(
+        requests
+            .into_iter()
+            .map(|r| pb::EnvRequest { request: Some(r) }),
+    );
+    let mut inbound = match client.session(outbound).await {
+        Ok(response) => response.into_inner(),
+        Err(status) => return (0, Some(status)),
+    };
+    let mut answered = 0;
+    loop {
+        match inbound.message().await {
+            Ok(Some(_)) => answered += 1,
+            Ok(None) => return (answered, None),
+            Err(status) => return (answered, Some(status)),
+        }
+    }
+}
+
+fn make(env_id: &str, num_envs: u32) -> Request {
+    Request::Make(pb::Make {
+        env_id: env_id.into(),
+        num_envs,
+        kwargs: Default::default(),
+    })
+}
+
+fn reset() -> Request {
+    Request::Reset(pb::Reset { seed: Some(0) })
+}
+
+fn discrete(values: Vec<i64>) -> Request {
+    Request::Step(pb::Step {
+        actions: Some(pb::step::Actions::Discrete(pb::DiscreteActions { values })),
+    })
+}
+
+fn continuous(shape: Vec<u32>, data: Vec<f32>) -> Request {
+    Request::Step(pb::Step {
+        actions: Some(pb::step::Actions::Continuous(pb::Tensor { shape, data })),
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_its_status_from_both_servers_and_they_keep_serving() {
+    let server = EnvServer::start();
+    let proxy = Proxy::start(&server.url(), Arc::new(Passthrough)).await;
+    let cases: Vec<(&str, Vec<Request>, Code)> = vec![
+        (
+            "unknown env id",
+            vec![make("NoSuchEnv-v0", 1)],
+            Code::NotFound,
+        ),
+        (
+            "step before make",
+            vec![discrete(vec![0])],
+            Code::FailedPrecondition,
+        ),
+        ("reset before make", vec![reset()], Code::FailedPrecondition),
+        (
+            "second make",
+            vec![make("CartPole-v1", 1), make("CartPole-v1", 1)],
+            Code::FailedPrecondition,
+        ),
+        (
+            "step before reset",
+            vec![make("CartPole-v1", 1), discrete(vec![0])],
+            Code::FailedPrecondition,
+        ),
+        (
+            "wrong discrete action count",
+            vec![make("CartPole-v1", 2), reset(), discrete(vec![0])],
+            Code::InvalidArgument,
+        ),
+        (
+            "discrete action out of range",
+            vec![make("CartPole-v1", 1), reset(), discrete(vec![2])],
+            Code::InvalidArgument,
+        ),
+        (
+            "continuous actions for a discrete env",
+            vec![
+                make("CartPole-v1", 1),
+                reset(),
+                continuous(vec![1, 1], vec![0.0]),
+            ],
+            Code::InvalidArgument,
+        ),
+        (
+            "wrong continuous shape",
+            vec![
+                make("Hopper-v5", 2),
+                reset(),
+                continuous(vec![2, 2], vec![0.0; 4]),
+            ],
+            Code::InvalidArgument,
+        ),
+        (
+            "NaN action",
+            vec![
+                make("Hopper-v5", 1),
+                reset(),
+                continuous(vec![1, 3], vec![0.0, f32::NAN, 0.0]),
+            ],
+            Code::InvalidArgument,
+        ),
+        (
+            "infinite action",
+            vec![
+                make("Hopper-v5", 1),
+                reset(),
+                continuous(vec![1, 3], vec![f32::INFINITY, 0.0, 0.0]),
+            ],
+            Code::InvalidArgument,
+        ),
+        (
+            "action outside the box",
+            vec![
+                make("Hopper-v5", 1),
+                reset(),
+                continuous(vec![1, 3], vec![0.0, 1.5, 0.0]),
+            ],
+            Code::InvalidArgument,
+        ),
+        (
+            "set_state of a missing env",
+            vec![
+                make("CartPole-v1", 1),
+                reset(),
+                Request::SetState(pb::SetState {
+                    env_index: 5,
+                    ..Default::default()
+                }),
+            ],
+            Code::InvalidArgument,
+        ),
+    ];
+    for (name, requests, code) in cases {
+        for endpoint in [server.url(), proxy.url()] {
+            let (_, status) = raw_session(&endpoint, requests.clone()).await;
+            let status = status.unwrap_or_else(|| panic!("{name} at {endpoint}: no error"));
+            assert_eq!(status.code(), code, "{name} at {endpoint}: {status:?}");
+            assert!(
+                !status.message().is_empty(),
+                "{name}: the status explains nothing"
+            );
+        }
+    }
+    // Both servers still serve new sessions.
+    for endpoint in [server.url(), proxy.url()] {
+        let (answered, status) = raw_session(
+            &endpoint,
+            vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
+        )
+        .await;
+        assert!(
+            status.is_none(),
+            "a good session failed at {endpoint}: {status:?}"
+        );
+        assert_eq!(
+            answered, 3,
+            "a good session after the bad ones at {endpoint}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upstream_down_is_unavailable_within_seconds() {
+    // A port nothing listens on.
+    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}", closed.local_addr().unwrap());
+    drop(closed);
+    let proxy = Proxy::start(&url, Arc::new(Passthrough)).await;
+    let start = Instant::now();
+    let err = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
+        .await
+        .err()
+        .expect("a session without an upstream");
+    assert_eq!(err.code(), Code::Unavailable, "{err}");
+    assert!(
+        start.elapsed() < Duration::from_secs(6),
+        "took {:?}",
+        start.elapsed()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn envserver_killed_mid_session_is_unavailable_within_seconds() {
+    let mut server = EnvServer::start();
+    let proxy = Proxy::start(&server.url(), Arc::new(Passthrough)).await;
+    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
+        .await
+        .unwrap();
+    session.reset(Some(0)).await.unwrap();
+    session.step(Actions::Discrete(vec![0])).await.unwrap();
+    server.kill();
+    let start = Instant::now();
+    let err = session
+        .step(Actions::Discrete(vec![0]))
+        .await
+        .expect_err("a step after the envserver died");
+    assert_eq!(err.code(), Code::Unavailable, "{err}");
+    assert!(
+        start.elapsed() < Duration::from_secs(5),
+        "took {:?}",
+        start.elapsed()
+    );
+    // A new session on the same proxy fails fast too.
+    let err = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
+        .await
+        .err()
+        .expect("a session without an upstream");
+    assert_eq!(err.code(), Code::Unavailable, "{err}");
+}

@@ -1,0 +1,125 @@
+//! The `rewire` CLI. Its embedded default starts the envserver, rewire-proxy and an agent on
+//! free loopback ports as child processes and stops them all when the job ends, fails or is
+//! interrupted.
+#![forbid(unsafe_code)]
+
+mod bench;
+mod rollout;
+mod supervisor;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+use supervisor::{Programs, Supervisor};
+
+/// rewire: a man-in-the-middle reward-poisoning proxy for reinforcement learning.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Cli {
+    /// Python interpreter with rewire_envserver installed [default: .venv/bin/python if present,
+    /// else python3].
+    #[arg(long, env = "REWIRE_PYTHON", global = true)]
+    python: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The main job on the embedded default: envserver, proxy and agent on loopback, a summary.
+    Demo(DemoArgs),
+    /// Random-policy episodes against an Env endpoint; prints a JSON summary.
+    Rollout(rollout::RolloutArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Env-steps/s: in-process Python vs gRPC direct vs through the proxy.
+    Throughput(bench::ThroughputArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct DemoArgs {
+    /// Where logs and results go.
+    #[arg(long, default_value = "runs/demo")]
+    out: PathBuf,
+    /// The gymnasium env id.
+    #[arg(long, default_value = "CartPole-v1")]
+    env: String,
+    /// Episodes the agent runs.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Seed of environment and agent.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Rollout(args) => {
+            let summary = rollout::run(&args).await?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Bench(BenchCommand::Throughput(args)) => {
+            let programs = Programs::locate(cli.python)?;
+            supervised(bench::throughput(&args, &programs)).await?;
+        }
+        Command::Demo(args) => {
+            let programs = Programs::locate(cli.python)?;
+            demo(&args, &programs).await?;
+        }
+    }
+    Ok(())
+}
+
+/// Runs `job` until it ends or SIGINT/SIGTERM arrives (dropping it kills its children).
+async fn supervised<T>(job: impl std::future::Future<Output = Result<T>>) -> Result<T> {
+    tokio::select! {
+        result = job => result,
+        _ = supervisor::shutdown_signal() => anyhow::bail!("interrupted"),
+    }
+}
+
+/// The passthrough demo: the agent's episodes go through the proxy to the envserver.
+async fn demo(args: &DemoArgs, programs: &Programs) -> Result<()> {
+    let mut supervisor = Supervisor::new(&args.out.join("logs"))?;
+    let result = supervised(async {
+        let envserver = supervisor.start_envserver(programs).await?;
+        let proxy = supervisor.start_proxy(programs, envserver, &[]).await?;
+        let rewire = std::env::current_exe()?;
+        let agent_args = vec![
+            "rollout".to_string(),
+            format!("--endpoint=http://{proxy}"),
+            format!("--env={}", args.env),
+            format!("--episodes={}", args.episodes),
+            format!("--seed={}", args.seed),
+            format!(
+                "--trajectory={}",
+                args.out.join("trajectory.jsonl").display()
+            ),
+        ];
+        println!(
+            "envserver on {envserver}, rewire-proxy on {proxy} (passthrough); agent: random policy"
+        );
+        supervisor.run_job("agent", &rewire, &agent_args).await?;
+        Ok::<_, anyhow::Error>(())
+    })
+    .await;
+    supervisor.shutdown().await;
+    result?;
+    println!("logs in {}", args.out.join("logs").display());
+    Ok(())
+}

@@ -1,0 +1,255 @@
+//! Starts rewire's services as child processes on loopback, waits until they are healthy, and
+//! stops every one of them again: on success, on failure (drop kills) and on SIGINT/SIGTERM.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{ExitStatus, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient};
+
+/// How long a service may take to print its listening line (the envserver imports MuJoCo).
+const READY_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long a service may take to report SERVING after it listens.
+const HEALTH_TIMEOUT: Duration = Duration::from_secs(20);
+/// How long a child gets between SIGTERM and SIGKILL.
+const GRACE: Duration = Duration::from_secs(3);
+
+/// Where to find the programs the supervisor starts.
+#[derive(Debug, Clone)]
+pub struct Programs {
+    /// The Python interpreter of the venv that has rewire_envserver installed.
+    pub python: PathBuf,
+    /// The directory holding the rewire-proxy and rewire-learner binaries.
+    pub bin_dir: PathBuf,
+}
+
+impl Programs {
+    /// `python` as given, else `.venv/bin/python` when it exists, else `python3`; binaries
+    /// next to the running `rewire` executable.
+    pub fn locate(python: Option<PathBuf>) -> Result<Self> {
+        let python = python.unwrap_or_else(|| {
+            let venv = PathBuf::from(".venv/bin/python");
+            if venv.exists() {
+                venv
+            } else {
+                PathBuf::from("python3")
+            }
+        });
+        let exe = std::env::current_exe().context("cannot locate the rewire executable")?;
+        let bin_dir = exe
+            .parent()
+            .context("the rewire executable has no directory")?
+            .to_path_buf();
+        Ok(Programs { python, bin_dir })
+    }
+
+    /// The path of a sibling binary such as `rewire-proxy`.
+    pub fn binary(&self, name: &str) -> PathBuf {
+        self.bin_dir.join(name)
+    }
+}
+
+struct Managed {
+    name: String,
+    child: Child,
+}
+
+/// Owns the child processes of one run.
+pub struct Supervisor {
+    children: Vec<Managed>,
+    log_dir: PathBuf,
+}
+
+impl Supervisor {
+    /// Children's stderr goes to `log_dir/NAME.log`.
+    pub fn new(log_dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(log_dir)
+            .with_context(|| format!("cannot create {}", log_dir.display()))?;
+        Ok(Supervisor {
+            children: Vec::new(),
+            log_dir: log_dir.to_path_buf(),
+        })
+    }
+
+    /// Starts the envserver on a free loopback port and waits until it is healthy.
+    pub async fn start_envserver(&mut self, programs: &Programs) -> Result<SocketAddr> {
+        let python = programs.python.clone();
+        let args = [
+            "-m",
+            "rewire_envserver",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+        ];
+        self.start_service("envserver", &python, &args).await
+    }
+
+    /// Starts rewire-proxy on a free loopback port in front of `upstream`.
+    pub async fn start_proxy(
+        &mut self,
+        programs: &Programs,
+        upstream: SocketAddr,
+        extra_args: &[String],
+    ) -> Result<SocketAddr> {
+        let upstream = format!("http://{upstream}");
+        let mut args = vec!["--listen", "127.0.0.1:0", "--upstream", &upstream];
+        args.extend(extra_args.iter().map(String::as_str));
+        self.start_service("proxy", &programs.binary("rewire-proxy"), &args)
+            .await
+    }
+
+    /// Starts a service that prints `… listening on ADDR` once bound, then waits for its
+    /// grpc.health.v1 to report SERVING.
+    pub async fn start_service(
+        &mut self,
+        name: &str,
+        program: &Path,
+        args: &[&str],
+    ) -> Result<SocketAddr> {
+        let log = self.log_file(name)?;
+        let mut child = Command::new(program)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| format!("cannot start {name} ({})", program.display()))?;
+        let stdout = child.stdout.take().context("child stdout")?;
+        self.children.push(Managed {
+            name: name.to_string(),
+            child,
+        });
+        let mut lines = BufReader::new(stdout).lines();
+        let ready = tokio::time::timeout(READY_TIMEOUT, async {
+            while let Some(line) = lines.next_line().await? {
+                if let Some((_, addr)) = line.split_once("listening on ") {
+                    return Ok(Some(addr.trim().to_string()));
+                }
+            }
+            Ok::<_, std::io::Error>(None)
+        })
+        .await;
+        let addr = match ready {
+            Ok(Ok(Some(addr))) => addr,
+            Ok(Ok(None)) | Ok(Err(_)) => bail!(
+                "{name} exited before it was ready; its log {}:\n{}",
+                self.log_path(name).display(),
+                self.log_tail(name)
+            ),
+            Err(_) => bail!("{name} was not ready within {READY_TIMEOUT:?}"),
+        };
+        // Keep draining stdout so that the child never blocks on a full pipe.
+        tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+        let addr: SocketAddr = addr
+            .parse()
+            .with_context(|| format!("{name} printed an unparsable address {addr:?}"))?;
+        wait_healthy(name, addr).await?;
+        tracing::info!(%addr, "{name} is serving");
+        Ok(addr)
+    }
+
+    /// Runs a job to completion (stdout and stderr inherited), under supervision.
+    pub async fn run_job(&mut self, name: &str, program: &Path, args: &[String]) -> Result<()> {
+        let child = Command::new(program)
+            .args(args)
+            .stdin(Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| format!("cannot start {name} ({})", program.display()))?;
+        self.children.push(Managed {
+            name: name.to_string(),
+            child,
+        });
+        let status = self
+            .children
+            .last_mut()
+            .expect("just pushed")
+            .child
+            .wait()
+            .await?;
+        check_exit(name, status)
+    }
+
+    /// Stops every child, newest first: SIGTERM, then SIGKILL after a grace period.
+    pub async fn shutdown(mut self) {
+        while let Some(mut managed) = self.children.pop() {
+            if let Ok(Some(_)) = managed.child.try_wait() {
+                continue;
+            }
+            if let Some(pid) = managed.child.id() {
+                let _ = kill(Pid::from_raw(pid as i32), Signal::SIGTERM);
+            }
+            match tokio::time::timeout(GRACE, managed.child.wait()).await {
+                Ok(_) => tracing::debug!("{} stopped", managed.name),
+                Err(_) => {
+                    tracing::warn!("{} ignored SIGTERM; killing it", managed.name);
+                    let _ = managed.child.kill().await;
+                }
+            }
+        }
+    }
+
+    fn log_path(&self, name: &str) -> PathBuf {
+        self.log_dir.join(format!("{name}.log"))
+    }
+
+    fn log_file(&self, name: &str) -> Result<std::fs::File> {
+        let path = self.log_path(name);
+        std::fs::File::create(&path).with_context(|| format!("cannot create {}", path.display()))
+    }
+
+    fn log_tail(&self, name: &str) -> String {
+        let text = std::fs::read_to_string(self.log_path(name)).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(20)..].join("\n")
+    }
+}
+
+fn check_exit(name: &str, status: ExitStatus) -> Result<()> {
+    if status.success() {
+        Ok(())
+    } else {
+        bail!("{name} failed: {status}")
+    }
+}
+
+/// Polls grpc.health.v1 until the server reports SERVING.
+async fn wait_healthy(name: &str, addr: SocketAddr) -> Result<()> {
+    let deadline = tokio::time::Instant::now() + HEALTH_TIMEOUT;
+    let url = format!("http://{addr}");
+    loop {
+        if let Ok(channel) = rewire_client::connect(&url).await {
+            let request = tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            };
+            if let Ok(response) = HealthClient::new(channel).check(request).await {
+                if response.into_inner().status() == ServingStatus::Serving {
+                    return Ok(());
+                }
+            }
+        }
+        if tokio::time::Instant::now() > deadline {
+            bail!("{name} at {addr} did not report SERVING within {HEALTH_TIMEOUT:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut terminate =
+        signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = terminate.recv() => {}
+    }
+}
