@@ -27,9 +27,10 @@ class EnvError(Exception):
         self.message = message
 
 
-# Keyword arguments that make no sense behind the protocol (there is no way to get frames back,
-# and "human" rendering would try to open a window on the server).
-REFUSED_KWARGS = frozenset({"render_mode"})
+# Keyword arguments of gymnasium.make that make no sense behind the protocol: there is no way to
+# get frames back ("human" rendering would try to open a window on the server), and an
+# Autoreset wrapper inside each copy would fight the vector env's SAME_STEP autoreset.
+REFUSED_KWARGS = frozenset({"render_mode", "autoreset"})
 
 
 def check_env_id(env_id: str) -> gymnasium.envs.registration.EnvSpec:
@@ -77,7 +78,7 @@ def make_envs(env_id: str, num_envs: int, kwargs: Mapping[str, Any] | None = Non
     except gymnasium.error.DependencyNotInstalled as exc:
         _close_all(made)
         raise EnvError("FAILED_PRECONDITION", f"cannot make {env_id!r}: {exc}") from None
-    except (TypeError, ValueError, AttributeError, gymnasium.error.Error) as exc:
+    except (TypeError, ValueError, AttributeError, AssertionError, gymnasium.error.Error) as exc:
         _close_all(made)
         raise EnvError(
             "INVALID_ARGUMENT",
@@ -108,10 +109,13 @@ def _close_all(envs: list[gymnasium.Env]) -> None:
 
 
 def max_episode_steps(venv: SyncVectorEnv) -> int:
-    """The time limit of one env (from its spec, including a `max_episode_steps` kwarg), or 0."""
+    """The time limit of one env (from its spec, including a `max_episode_steps` kwarg), or 0
+    when there is none (or none that a uint32 holds)."""
     spec = getattr(venv.envs[0], "spec", None)
     steps = getattr(spec, "max_episode_steps", None) if spec is not None else None
-    return int(steps) if steps else 0
+    if isinstance(steps, int) and 0 < steps < 2**32:
+        return steps
+    return 0
 
 
 @dataclass(frozen=True)

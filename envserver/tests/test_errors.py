@@ -102,6 +102,14 @@ def test_render_mode_refused(open_session):
     expect_status(INVALID, open_session().make, "CartPole-v1", 1, render_mode="human")
 
 
+def test_autoreset_wrapper_refused(open_session):
+    expect_status(INVALID, open_session().make, "CartPole-v1", 1, autoreset=True)
+
+
+def test_kwarg_of_the_wrong_type(open_session):
+    expect_status(INVALID, open_session().make, "CartPole-v1", 1, max_episode_steps="ten")
+
+
 def test_kwarg_without_value(open_session):
     req = pb.EnvRequest(
         make=pb.Make(env_id="CartPole-v1", num_envs=1, kwargs={"max_episode_steps": pb.KwargValue()})

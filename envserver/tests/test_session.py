@@ -69,6 +69,12 @@ def test_make_kwargs_are_typed(open_session):
     assert spec.max_episode_steps == 1000
 
 
+def test_no_time_limit_is_zero(open_session):
+    # gymnasium: max_episode_steps=-1 drops the TimeLimit wrapper.
+    assert open_session().make("CliffWalking-v1", num_envs=1).max_episode_steps == 0
+    assert open_session().make("CartPole-v1", num_envs=1, max_episode_steps=-1).max_episode_steps == 0
+
+
 def test_infinite_bounds_travel_as_infinity(open_session):
     spec = open_session().make("Hopper-v5", num_envs=1)
     assert all(np.isinf(spec.observation_space.box.low))
