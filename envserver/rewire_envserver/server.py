@@ -5,13 +5,14 @@ Python the cost that dominates is per message, and the asyncio server spends mea
 CPU per message than the thread-pool server (no hand-off between a polling thread and a worker
 thread per request and per response). Envs step under the GIL either way, so several
 sessions would not step in parallel in one process anyway. Make (which may build hundreds of
-MuJoCo models) and closing envs run on a small thread pool so that health checks and the
-other sessions keep being served meanwhile.
+MuJoCo models) runs on a small thread pool so that health checks and the other sessions keep
+being served meanwhile.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import threading
 from concurrent import futures
@@ -79,7 +80,9 @@ class EnvServicer(env_pb2_grpc.EnvServicer):
         self.max_envs = max_envs
         self.max_sessions = max_sessions
         self.max_total_envs = max_total_envs
-        self._executor = executor
+        self._executor = executor or futures.ThreadPoolExecutor(
+            max_workers=DEFAULT_WORKERS, thread_name_prefix="envserver-make"
+        )
         self._lock = threading.Lock()  # the counters are read from other threads (tests)
         self._sessions = 0
         self._envs = 0
@@ -117,9 +120,9 @@ class EnvServicer(env_pb2_grpc.EnvServicer):
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
                 f"the envserver already serves {self.max_sessions} sessions (--max-sessions)",
             )
-        loop = asyncio.get_running_loop()
         session = EnvSession(self.max_envs)
         reserved = 0
+        making = None  # the concurrent.futures.Future of a Make in flight
         handle = session.handle
         read = context.read
         write = context.write
@@ -141,13 +144,15 @@ class EnvServicer(env_pb2_grpc.EnvServicer):
                                     f"{self.max_total_envs}",
                                 )
                             reserved = n
+                        making = self._executor.submit(handle, request)
                         try:
-                            response = await loop.run_in_executor(self._executor, handle, request)
-                        except BaseException:
-                            if session.venv is None and reserved:
+                            response = await asyncio.wrap_future(making)
+                        except Exception:
+                            if reserved and session.venv is None:  # the Make failed
                                 self._release_envs(reserved)
                                 reserved = 0
                             raise
+                        making = None
                     else:
                         response = handle(request)
                 except EnvError as exc:
@@ -165,12 +170,22 @@ class EnvServicer(env_pb2_grpc.EnvServicer):
                 await write(response)
         finally:
             # Reached on EOF, on abort, and on cancellation (client gone, server stopping).
-            try:
-                session.close()
-            finally:
-                with self._lock:
-                    self._sessions -= 1
-                    self._envs -= reserved
+            # A Make still running in its thread closes its envs when it is done, without
+            # blocking the event loop meanwhile.
+            finish = functools.partial(self._finish, session, reserved)
+            if making is not None and not making.done():
+                log.debug("session closed during Make; its envs close when it is done")
+                making.add_done_callback(lambda _future: finish())
+            else:
+                finish()
+
+    def _finish(self, session: EnvSession, reserved: int) -> None:
+        try:
+            session.close()
+        finally:
+            with self._lock:
+                self._sessions -= 1
+                self._envs -= reserved
 
 
 async def start_server(

@@ -136,6 +136,9 @@ class EnvSession:
             self.act_low = act_info.low.reshape(1, -1)
             self.act_high = act_info.high.reshape(1, -1)
             self.act_dtype = act_info.dtype
+            self.act_unbounded = bool(
+                np.isinf(act_info.low).any() or np.isinf(act_info.high).any()
+            )
         else:
             self.act_lo = act_info.start
             self.act_hi = act_info.start + act_info.n  # exclusive
@@ -196,16 +199,24 @@ class EnvSession:
                 "INVALID_ARGUMENT",
                 f"Step.discrete has {len(values)} actions, expected one per env ({self.num_envs})",
             )
+        lo, hi = self.act_lo, self.act_hi
+        if self.num_envs <= 64:  # plain Python is faster than numpy for a few values
+            v = values[:]
+            if min(v) < lo or max(v) >= hi:
+                self._discrete_error(np.array(v, dtype=np.int64))
+            return np.array(v, dtype=np.int64)
         a = np.array(values, dtype=np.int64)
-        bad = (a < self.act_lo) | (a >= self.act_hi)
-        if bad.any():
-            i = int(_flatnonzero(bad)[0])
-            raise EnvError(
-                "INVALID_ARGUMENT",
-                f"env {i}: action {int(a[i])} outside the action space "
-                f"[{self.act_lo}, {self.act_hi - 1}]",
-            )
+        if ((a < lo) | (a >= hi)).any():
+            self._discrete_error(a)
         return a
+
+    def _discrete_error(self, a: np.ndarray) -> None:
+        i = int(_flatnonzero((a < self.act_lo) | (a >= self.act_hi))[0])
+        raise EnvError(
+            "INVALID_ARGUMENT",
+            f"env {i}: action {int(a[i])} outside the action space "
+            f"[{self.act_lo}, {self.act_hi - 1}]",
+        )
 
     def _box_actions(self, step) -> np.ndarray:
         if step.WhichOneof("actions") != "continuous":
@@ -229,24 +240,30 @@ class EnvSession:
                 f"needs {self.act_total}",
             )
         flat = np.array(data[:], dtype=_float32).reshape(self.num_envs, -1)
-        if not _isfinite(flat).all():
-            i, j = (int(k[0]) for k in np.nonzero(~_isfinite(flat)))
-            raise EnvError(
-                "INVALID_ARGUMENT", f"env {i}: action entry {j} is {float(flat[i, j])} (not finite)"
-            )
-        bad = (flat < self.act_low) | (flat > self.act_high)
-        if bad.any():
-            i, j = (int(k[0]) for k in np.nonzero(bad))
-            raise EnvError(
-                "INVALID_ARGUMENT",
-                f"env {i}: action entry {j} = {float(flat[i, j])!r} outside the action box "
-                f"[{float(self.act_low[0, j])!r}, {float(self.act_high[0, j])!r}] "
-                "(values are refused, not clipped)",
-            )
+        # One pass for the common case: NaN fails both comparisons, so `inside` is False for it
+        # (and for ±inf, unless the box is unbounded there).
+        inside = (flat >= self.act_low) & (flat <= self.act_high)
+        if not inside.all() or (self.act_unbounded and not _isfinite(flat).all()):
+            self._box_error(flat)
         actions = flat.reshape(self.act_batch)
         if actions.dtype != self.act_dtype:
             actions = actions.astype(self.act_dtype)
         return actions
+
+    def _box_error(self, flat: np.ndarray) -> None:
+        finite = _isfinite(flat)
+        if not finite.all():
+            i, j = (int(k[0]) for k in np.nonzero(~finite))
+            raise EnvError(
+                "INVALID_ARGUMENT", f"env {i}: action entry {j} is {float(flat[i, j])} (not finite)"
+            )
+        i, j = (int(k[0]) for k in np.nonzero((flat < self.act_low) | (flat > self.act_high)))
+        raise EnvError(
+            "INVALID_ARGUMENT",
+            f"env {i}: action entry {j} = {float(flat[i, j])!r} outside the action box "
+            f"[{float(self.act_low[0, j])!r}, {float(self.act_high[0, j])!r}] "
+            "(values are refused, not clipped)",
+        )
 
     # ----------------------------------------------------------------------------- SetState
     def _set_state(self, req) -> Any:

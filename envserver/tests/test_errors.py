@@ -249,6 +249,16 @@ def test_ended_streams_free_their_envs(server, channel):
     assert wait_until(lambda: servicer.active_sessions == 0 and servicer.active_envs == 0)
 
 
+def test_client_gone_during_make_frees_the_envs(server, channel):
+    servicer = server.servicer
+    assert wait_until(lambda: servicer.active_sessions == 0)
+    s = Session(channel)
+    s._requests.put(pb.EnvRequest(make=pb.Make(env_id="Walker2d-v5", num_envs=MAX_ENVS)))
+    assert wait_until(lambda: servicer.active_envs == MAX_ENVS, timeout=5)
+    s.cancel()
+    assert wait_until(lambda: servicer.active_sessions == 0 and servicer.active_envs == 0)
+
+
 def test_session_and_env_limits():
     config = ServerConfig(port=0, max_envs=8, max_sessions=2, max_total_envs=10)
     with BackgroundServer(config) as srv:
