@@ -19,7 +19,7 @@ use std::sync::Arc;
 
 use rewire_proto::v1::env_server::EnvServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 
 pub use hook::{ActionRef, Passthrough, RewardHook, Transition};
 
@@ -65,13 +65,16 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     tonic::transport::Server::builder()
-        .tcp_nodelay(true)
         .http2_keepalive_interval(Some(rewire_client::KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(rewire_client::KEEPALIVE_TIMEOUT))
         .add_service(health)
         .add_service(reflection)
         .add_service(env)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        // Nagle's algorithm would hold back the small step messages of lockstep agents.
+        .serve_with_incoming_shutdown(
+            TcpIncoming::from(listener).with_nodelay(Some(true)),
+            shutdown,
+        )
         .await?;
     Ok(())
 }
