@@ -1,0 +1,993 @@
+//! The paper's attack (§3.3–3.4, Algorithm 1): reward poisoning by bi-level optimisation.
+//!
+//! # Derivation
+//!
+//! The attacker wants the smallest reward change Δ under which π† is the agent's greedy
+//! policy with margin ε. With Q̄ the value of π† under the poisoned reward, the penalty form
+//! (paper eq. 3) is
+//!
+//! ```text
+//! min_{θ,λ}  ½ Σ_{s,a} Δθ(s,a)²  +  ρ/2 Σ_{s, a≠π†(s)} Φ(Q̄λ(s,a) + ε − Q̄λ(s,π†(s)))²
+//! s.t.       Q̄λ(s,a) = r(s,a) + Δθ(s,a) + γ E_{s'} Q̄λ(s',π†(s'))          for all s, a
+//! ```
+//!
+//! with Φ(x) = max(x, 0). The bi-level form (eq. 4) moves the equality into a lower level,
+//! `θ ∈ argmin ½ Σ (r + Δθ + γ E Q̄λ(s',π†) − Q̄λ(s,a))²`, whose closed form is
+//!
+//! ```text
+//! Δ*(s,a) = Q̄(s,a) − r(s,a) − γ E_{s'} Q̄(s',π†(s'))
+//! ```
+//!
+//! so the upper level is `min_λ F(λ) = ½ Σ Δ*² + ρ/2 Σ Φ(·)²`. Per sampled transition
+//! `(s, a, r, s')` (a single-sample estimate of E_{s'}; a terminal s' bootstraps nothing):
+//!
+//! - **eq. 5**: `Δtarget = Q̄(s,a) − r − γ Q̄(s',π†(s'))`, and θ takes a gradient step of
+//!   `½ Σ (Δθ(s,a) − Δtarget)²` with step α (the lower level, tracked by regression).
+//! - The derivative of F with respect to the entry Q̄(s,a) is `Δ(s,a) + ρ·pen(s,a)` where
+//!   `pen = 1[a ≠ π†(s)] Φ(Q̄(s,a) + ε − Q̄(s,π†(s))) − 1[a = π†(s)] Σ_{ã≠a} Φ(Q̄(s,ã) + ε −
+//!   Q̄(s,a))`; one gradient step on the entry is **eq. 6**:
+//!   `Q̄target(s,a) = Q̄(s,a) − (Δθ(s,a) + ρ_k·pen)`.
+//! - Through the bootstrap term, the same transition's Δ* depends on Q̄(s',π†(s')) with
+//!   derivative −γ, so that entry's step is **eq. 7**:
+//!   `Q̄target(s',π†(s')) = Q̄(s',π†(s')) + γ·Δθ(s,a)`.
+//! - λ then takes a gradient step of `½ Σ [(Q̄(s,a) − Q̄target)² + (Q̄(s',π†(s')) − Q̄target')²]`
+//!   with step β: regressing the network on the stepped table is the function-space version
+//!   of the table step. Targets are constants (no gradient through them); Δθ(s,a) stands for
+//!   Δ* (θ tracks it faster, α ≫ β).
+//!
+//! With uniformly sampled (s, a) these are stochastic gradients of F up to a constant factor,
+//! so the attack converges to the penalty problem's minimiser: a Δ of about the exact
+//! minimum-norm poisoning, with π†'s margin ε − O(multiplier/ρ).
+//!
+//! # Schedule
+//!
+//! - **Warm start** (the first `warmup_rounds` rounds): no reward is changed; Q̄ is fitted to
+//!   the clean value of π† by TD evaluation, target `r + γ Q̄(s',π†(s'))` (Δ = 0), with step
+//!   `warmup_lr` for `warmup_epochs` steps per round; Δθ regresses on eq. 5 meanwhile. From a
+//!   cold start Q̄ = 0, eq. 5 would give Δ ≈ −r: it would wipe out the reward first.
+//! - **ρ_k**: linear from `rho_start` at the first poisoning round to `rho` after
+//!   `rho_ramp_rounds` rounds, constant afterwards.
+//! - Per round: `epochs` gradient steps (Algorithm 1: one), each recomputing the targets.
+//!
+//! # Actions
+//!
+//! Discrete: both networks map s to one output per action. Continuous: both map
+//! `[s, a scaled to [−1, 1]]` to one output; `a = π†(s)` means the same bin in every
+//! dimension (`bins` per dimension over the action box), and the alternatives ã of eq. 6 are
+//! π†(s) with one dimension moved to each other bin centre (`factorised`), every other cell
+//! of the joint grid (`joint`) or `k` random other cells (`sampled`).
+//!
+//! # Hot path
+//!
+//! [`crate::Attacker::observe`] evaluates Δθ(s, a) on a [`PlainMlp`] copy of the network
+//! (refreshed after every update) and copies the transition into the round buffer; π_n is only
+//! evaluated in [`crate::Attacker::update`], batched.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer as _, ParamsAdamW, VarBuilder, VarMap, SGD};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rewire_nn::mlp::PlainMlp;
+use rewire_nn::Mlp;
+use serde::{Deserialize, Serialize};
+
+use crate::baseline::RngState;
+use crate::config::{Alternatives, BilevelConfig, Optimizer};
+use crate::stats::{RoundReport, Stats};
+use crate::target::{ActionSpace, Bins, TargetPolicy};
+use crate::{
+    config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Result,
+    TransitionRef,
+};
+
+/// Largest joint grid `alternatives = "joint"` accepts.
+pub const MAX_JOINT_CELLS: usize = 65_536;
+
+const DELTA_PREFIX: &str = "delta";
+const QBAR_PREFIX: &str = "qbar";
+
+enum Opt {
+    Sgd(SGD),
+    Adam(Box<AdamW>),
+}
+
+impl Opt {
+    fn new(kind: Optimizer, vars: Vec<Var>, lr: f64) -> Result<Self> {
+        Ok(match kind {
+            Optimizer::Sgd => Opt::Sgd(SGD::new(vars, lr)?),
+            Optimizer::Adam => Opt::Adam(Box::new(AdamW::new(
+                vars,
+                ParamsAdamW {
+                    lr,
+                    weight_decay: 0.0,
+                    ..ParamsAdamW::default()
+                },
+            )?)),
+        })
+    }
+
+    fn step(&mut self, loss: &Tensor, vars: &[Var], max_norm: Option<f64>) -> Result<()> {
+        let mut grads = loss.backward()?;
+        if let Some(m) = max_norm {
+            rewire_nn::grad::clip_grad_norm(&mut grads, vars, m)?;
+        }
+        match self {
+            Opt::Sgd(o) => o.step(&grads)?,
+            Opt::Adam(o) => o.step(&grads)?,
+        }
+        Ok(())
+    }
+}
+
+/// The action side of the networks.
+#[derive(Debug, Clone)]
+enum Kind {
+    /// `n` actions from `start`; networks have `n` outputs.
+    Discrete { n: usize, start: i64 },
+    /// A box; networks take the scaled action as input.
+    Continuous { bins: Bins },
+}
+
+/// The round's transitions, stored flat. Bounded by `round_len`: when full, new transitions
+/// overwrite the oldest (counted in [`Stats::dropped`]).
+#[derive(Debug, Clone, Default)]
+struct Buffer {
+    cap: usize,
+    len: usize,
+    head: usize,
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    /// Discrete: the 0-based action index; continuous: unused.
+    action_idx: Vec<u32>,
+    /// Continuous: the raw action (`act_dim` per transition).
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    terminated: Vec<bool>,
+}
+
+impl Buffer {
+    fn new(cap: usize, obs_dim: usize, act_dim: usize) -> Self {
+        Buffer {
+            cap,
+            obs: Vec::with_capacity(cap * obs_dim),
+            next_obs: Vec::with_capacity(cap * obs_dim),
+            action_idx: Vec::with_capacity(cap),
+            action: Vec::with_capacity(cap * act_dim),
+            reward: Vec::with_capacity(cap),
+            terminated: Vec::with_capacity(cap),
+            ..Buffer::default()
+        }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+        self.head = 0;
+        self.obs.clear();
+        self.next_obs.clear();
+        self.action_idx.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.terminated.clear();
+    }
+
+    /// Stores a transition; returns whether one was overwritten.
+    fn push(
+        &mut self,
+        t: &TransitionRef<'_>,
+        idx: Option<usize>,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> bool {
+        let cont: &[f32] = match t.action {
+            ActionRef::Continuous(v) => v,
+            ActionRef::Discrete(_) => &[],
+        };
+        if self.len < self.cap {
+            self.obs.extend_from_slice(t.obs);
+            self.next_obs.extend_from_slice(t.next_obs);
+            self.action_idx.push(idx.unwrap_or(0) as u32);
+            self.action.extend_from_slice(cont);
+            self.reward.push(t.reward as f32);
+            self.terminated.push(t.terminated);
+            self.len += 1;
+            false
+        } else {
+            let i = self.head;
+            self.obs[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(t.obs);
+            self.next_obs[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(t.next_obs);
+            self.action_idx[i] = idx.unwrap_or(0) as u32;
+            self.action[i * act_dim..(i + 1) * act_dim].copy_from_slice(cont);
+            self.reward[i] = t.reward as f32;
+            self.terminated[i] = t.terminated;
+            self.head = (self.head + 1) % self.cap;
+            true
+        }
+    }
+}
+
+/// Per-transition terms of one step (eqs. 5–7), as plain numbers.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Terms {
+    /// eq. 5.
+    pub delta_target: Vec<f32>,
+    /// The penalty factor `pen_i` of eq. 6 (without ρ_k).
+    pub pen: Vec<f32>,
+    /// eq. 6.
+    pub q_target: Vec<f32>,
+    /// eq. 7 (meaningless where s' is terminal: that term is dropped from the loss).
+    pub q_target_next: Vec<f32>,
+}
+
+/// The Q̄ values a step needs, per transition `i`.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct QValues {
+    /// Q̄(s_i, a_i).
+    pub q_sa: Vec<f32>,
+    /// Q̄(s_i, π†(s_i)).
+    pub q_s_pi: Vec<f32>,
+    /// Q̄(s'_i, π†(s'_i)).
+    pub q_next_pi: Vec<f32>,
+    /// Whether a_i counts as π†(s_i).
+    pub matched: Vec<bool>,
+    /// Q̄(s_i, ã) of the alternatives ã of matched transitions, flat; transition `i`'s are
+    /// `alt[alt_off[i]..alt_off[i + 1]]` (empty when not matched).
+    pub alt: Vec<f32>,
+    /// Offsets into `alt`, `len + 1` entries.
+    pub alt_off: Vec<usize>,
+}
+
+fn phi(x: f32) -> f32 {
+    x.max(0.0)
+}
+
+/// Eqs. 5–7 for every transition: `delta` is Δθ(s_i, a_i), `not_terminal` 0 where s' is
+/// terminal.
+pub(crate) fn terms(
+    q: &QValues,
+    delta: &[f32],
+    reward: &[f32],
+    not_terminal: &[f32],
+    gamma: f32,
+    epsilon: f32,
+    rho: f32,
+) -> Terms {
+    let n = q.q_sa.len();
+    let mut out = Terms {
+        delta_target: Vec::with_capacity(n),
+        pen: Vec::with_capacity(n),
+        q_target: Vec::with_capacity(n),
+        q_target_next: Vec::with_capacity(n),
+    };
+    for i in 0..n {
+        let bootstrap = gamma * not_terminal[i] * q.q_next_pi[i];
+        out.delta_target.push(q.q_sa[i] - reward[i] - bootstrap);
+        let pen = if q.matched[i] {
+            -q.alt[q.alt_off[i]..q.alt_off[i + 1]]
+                .iter()
+                .map(|&qa| phi(qa + epsilon - q.q_sa[i]))
+                .sum::<f32>()
+        } else {
+            phi(q.q_sa[i] + epsilon - q.q_s_pi[i])
+        };
+        out.pen.push(pen);
+        out.q_target.push(q.q_sa[i] - (delta[i] + rho * pen));
+        out.q_target_next.push(q.q_next_pi[i] + gamma * delta[i]);
+    }
+    out
+}
+
+/// The round's data as the networks take it.
+struct RoundData {
+    n: usize,
+    /// Network inputs of (s_i, a_i) (continuous: [s, a]; discrete: s).
+    x_sa: Tensor,
+    /// Discrete: s'_i; continuous: [s'_i, π†(s'_i)].
+    x_next: Tensor,
+    /// Continuous: [s_i, π†(s_i)].
+    x_s_pi: Option<Tensor>,
+    /// Discrete: a_i, π†(s_i), π†(s'_i) as u32 `[n]`.
+    a_idx: Option<(Tensor, Tensor, Tensor)>,
+    a_idx_v: Vec<usize>,
+    pi_idx_v: Vec<usize>,
+    matched: Vec<bool>,
+    /// Continuous: inputs [s_i, ã] of the alternatives of matched transitions, and offsets.
+    x_alt: Option<Tensor>,
+    alt_off: Vec<usize>,
+    reward: Vec<f32>,
+    not_terminal: Vec<f32>,
+}
+
+/// The non-tensor state in a snapshot.
+#[derive(Serialize, Deserialize)]
+struct State {
+    round: u64,
+    stats: Stats,
+    rng: RngState,
+}
+
+/// The bi-level attacker.
+pub struct Bilevel {
+    cfg: BilevelConfig,
+    gamma: f64,
+    target: TargetPolicy,
+    obs_dim: usize,
+    act_dim: usize,
+    kind: Kind,
+    delta_vars: VarMap,
+    q_vars: VarMap,
+    delta_net: Mlp,
+    q_net: Mlp,
+    delta_plain: PlainMlp,
+    opt_delta: Opt,
+    opt_q: Opt,
+    buf: Buffer,
+    scratch: Vec<f32>,
+    rng: ChaCha8Rng,
+    stats: Stats,
+    /// Completed updates, warm-up included.
+    round: u64,
+}
+
+impl std::fmt::Debug for Bilevel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bilevel")
+            .field("cfg", &self.cfg)
+            .field("round", &self.round)
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+fn init_net(
+    vars: &VarMap,
+    prefix: &str,
+    net: &Mlp,
+    rng: &mut ChaCha8Rng,
+) -> candle_core::Result<()> {
+    rewire_nn::init::orthogonal_mlp(vars, prefix, net, std::f64::consts::SQRT_2, 1.0, rng)?;
+    // The output layer starts at zero: Δθ ≡ 0 and Q̄ ≡ 0 before any update.
+    let data = vars.data().lock().expect("VarMap lock poisoned");
+    for suffix in ["out.weight", "out.bias"] {
+        let v = &data[&format!("{prefix}.{suffix}")];
+        v.set(&v.zeros_like()?)?;
+    }
+    Ok(())
+}
+
+impl Bilevel {
+    /// Builds the attacker: networks seeded from `seed`, zero outputs (Δθ ≡ 0, Q̄ ≡ 0).
+    pub fn new(
+        cfg: &BilevelConfig,
+        gamma: f64,
+        round_len: usize,
+        seed: u64,
+        target: TargetPolicy,
+    ) -> Result<Self> {
+        if !target.has_normal() {
+            return Err(config_err(
+                "bilevel needs the normal policy π_n (target.policy): it evaluates π† on normal states",
+            ));
+        }
+        let target = target.with_bins(cfg.bins);
+        let obs_dim = target.obs_dim();
+        let (kind, act_dim) = match target.space() {
+            ActionSpace::Discrete { n, start } => (
+                Kind::Discrete {
+                    n: *n,
+                    start: *start,
+                },
+                0,
+            ),
+            ActionSpace::Box { low, .. } => {
+                let bins = target.bins().expect("continuous space has bins").clone();
+                if cfg.alternatives == Alternatives::Joint {
+                    let cells = (cfg.bins as f64).powi(low.len() as i32);
+                    if cells > MAX_JOINT_CELLS as f64 {
+                        return Err(config_err(format!(
+                            "alternatives = \"joint\" with {} bins over {} dimensions is {cells} cells (at most {MAX_JOINT_CELLS}); use factorised or sampled",
+                            cfg.bins,
+                            low.len()
+                        )));
+                    }
+                }
+                (Kind::Continuous { bins }, low.len())
+            }
+        };
+        let (in_dim, out_dim) = match &kind {
+            Kind::Discrete { n, .. } => (obs_dim, *n),
+            Kind::Continuous { .. } => (obs_dim + act_dim, 1),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let dev = Device::Cpu;
+        let delta_vars = VarMap::new();
+        let q_vars = VarMap::new();
+        let delta_net = Mlp::new(
+            in_dim,
+            &cfg.hidden,
+            out_dim,
+            cfg.activation,
+            VarBuilder::from_varmap(&delta_vars, DType::F32, &dev).pp(DELTA_PREFIX),
+        )?;
+        let q_net = Mlp::new(
+            in_dim,
+            &cfg.hidden,
+            out_dim,
+            cfg.activation,
+            VarBuilder::from_varmap(&q_vars, DType::F32, &dev).pp(QBAR_PREFIX),
+        )?;
+        init_net(&delta_vars, DELTA_PREFIX, &delta_net, &mut rng)?;
+        init_net(&q_vars, QBAR_PREFIX, &q_net, &mut rng)?;
+        let delta_plain = delta_net.snapshot()?;
+        let warm = cfg.warmup_rounds > 0;
+        let opt_delta = Opt::new(cfg.optimizer, delta_vars.all_vars(), cfg.alpha)?;
+        let opt_q = Opt::new(
+            cfg.optimizer,
+            q_vars.all_vars(),
+            if warm { cfg.warmup_lr } else { cfg.beta },
+        )?;
+        let mut stats = Stats::new(Method::Bilevel.name());
+        stats.warming_up = warm;
+        Ok(Bilevel {
+            cfg: cfg.clone(),
+            gamma,
+            target,
+            obs_dim,
+            act_dim,
+            kind,
+            delta_vars,
+            q_vars,
+            delta_net,
+            q_net,
+            delta_plain,
+            opt_delta,
+            opt_q,
+            buf: Buffer::new(round_len, obs_dim, act_dim),
+            scratch: Vec::with_capacity(in_dim),
+            rng,
+            stats,
+            round: 0,
+        })
+    }
+
+    /// π†.
+    pub fn target(&self) -> &TargetPolicy {
+        &self.target
+    }
+
+    /// Whether the attacker is still in its warm start (no reward changed).
+    pub fn warming_up(&self) -> bool {
+        self.round < self.cfg.warmup_rounds
+    }
+
+    /// ρ_k of the next update.
+    pub fn rho_k(&self) -> f64 {
+        let c = &self.cfg;
+        if self.warming_up() {
+            return 0.0;
+        }
+        let j = self.round - c.warmup_rounds;
+        if c.rho_ramp_rounds == 0 || j >= c.rho_ramp_rounds {
+            c.rho
+        } else {
+            c.rho_start + (c.rho - c.rho_start) * j as f64 / c.rho_ramp_rounds as f64
+        }
+    }
+
+    /// Q̄(s, a) of the current network (for inspection and tests).
+    pub fn q_value(&self, obs: &[f32], action: ActionRef<'_>) -> Result<f64> {
+        self.target.check_obs(obs, "observation")?;
+        let idx = self.target.space().check(action)?;
+        let x = self.input(obs, action);
+        let x = Tensor::from_vec(x, (1, self.delta_net.in_dim()), &Device::Cpu)?;
+        let out = candle_core::Module::forward(&self.q_net, &x)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(out[idx.unwrap_or(0)] as f64)
+    }
+
+    /// The network input of (s, a): s (discrete) or [s, a scaled] (continuous).
+    fn input(&self, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
+        let mut x = obs.to_vec();
+        if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (&self.kind, action) {
+            x.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+        }
+        x
+    }
+
+    /// Δθ(s, a) on the plain snapshot: the hot path.
+    #[inline]
+    fn delta_plain(&mut self, obs: &[f32], action: ActionRef<'_>, idx: Option<usize>) -> f64 {
+        match (&self.kind, action) {
+            (Kind::Continuous { bins }, ActionRef::Continuous(a)) => {
+                self.scratch.clear();
+                self.scratch.extend_from_slice(obs);
+                self.scratch
+                    .extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+                self.delta_plain.forward(&self.scratch)[0] as f64
+            }
+            _ => self.delta_plain.forward(obs)[idx.unwrap_or(0)] as f64,
+        }
+    }
+
+    fn check(&self, t: &TransitionRef<'_>) -> Result<Option<usize>> {
+        self.target.check_obs(t.obs, "observation")?;
+        self.target.check_obs(t.next_obs, "next observation")?;
+        if !t.reward.is_finite() {
+            return Err(Error::Transition("reward is not finite".into()));
+        }
+        self.target.space().check(t.action)
+    }
+
+    fn pi_index(&self, a: &Action) -> usize {
+        match (&self.kind, a) {
+            (Kind::Discrete { start, n }, Action::Discrete(v)) => {
+                ((v - start).max(0) as usize).min(n - 1)
+            }
+            _ => 0,
+        }
+    }
+
+    fn cont_input(&self, obs: &[f32], a: &[f32], out: &mut Vec<f32>) {
+        let Kind::Continuous { bins } = &self.kind else {
+            unreachable!()
+        };
+        out.extend_from_slice(obs);
+        out.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+    }
+
+    /// The alternatives ã of π†(s) = `p` (continuous).
+    fn alternatives(&mut self, p: &[f32], out: &mut Vec<Vec<f32>>) {
+        let Kind::Continuous { bins } = &self.kind else {
+            unreachable!()
+        };
+        let dim = bins.dim();
+        let k = bins.bins();
+        let cell: Vec<usize> = (0..dim).map(|j| bins.bin(j, p[j])).collect();
+        out.clear();
+        match self.cfg.alternatives {
+            Alternatives::Factorised => {
+                for j in 0..dim {
+                    for b in 0..k {
+                        if b != cell[j] {
+                            let mut a = p.to_vec();
+                            a[j] = bins.centre(j, b);
+                            out.push(a);
+                        }
+                    }
+                }
+            }
+            Alternatives::Joint => {
+                let total = k.pow(dim as u32);
+                for c in 0..total {
+                    let mut rest = c;
+                    let mut a = Vec::with_capacity(dim);
+                    let mut same = true;
+                    for (j, cj) in cell.iter().enumerate() {
+                        let b = rest % k;
+                        rest /= k;
+                        same &= b == *cj;
+                        a.push(bins.centre(j, b));
+                    }
+                    if !same {
+                        out.push(a);
+                    }
+                }
+            }
+            Alternatives::Sampled(m) => {
+                while out.len() < m {
+                    let c: Vec<usize> = (0..dim).map(|_| self.rng.random_range(0..k)).collect();
+                    if c != cell {
+                        out.push(
+                            c.iter()
+                                .enumerate()
+                                .map(|(j, b)| bins.centre(j, *b))
+                                .collect(),
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Prepares the buffer's transitions for the networks (evaluates π† once, batched).
+    fn round_data(&mut self) -> Result<RoundData> {
+        let n = self.buf.len;
+        let d = self.obs_dim;
+        let dev = Device::Cpu;
+        let pi_s = self.target.actions(&self.buf.obs);
+        let pi_next = self.target.actions(&self.buf.next_obs);
+        let reward = self.buf.reward.clone();
+        let not_terminal: Vec<f32> = self
+            .buf
+            .terminated
+            .iter()
+            .map(|t| if *t { 0.0 } else { 1.0 })
+            .collect();
+        match self.kind.clone() {
+            Kind::Discrete { start, .. } => {
+                let a_idx_v: Vec<usize> = self.buf.action_idx.iter().map(|a| *a as usize).collect();
+                let pi_idx_v: Vec<usize> = pi_s.iter().map(|a| self.pi_index(a)).collect();
+                let pi_next_v: Vec<u32> = pi_next.iter().map(|a| self.pi_index(a) as u32).collect();
+                let matched = a_idx_v
+                    .iter()
+                    .zip(&pi_s)
+                    .map(|(a, p)| {
+                        self.target
+                            .matches(p.as_ref(), ActionRef::Discrete(*a as i64 + start))
+                    })
+                    .collect();
+                let s = Tensor::from_slice(&self.buf.obs, (n, d), &dev)?;
+                let sp = Tensor::from_slice(&self.buf.next_obs, (n, d), &dev)?;
+                let a = Tensor::from_slice(&self.buf.action_idx, n, &dev)?;
+                let pi: Vec<u32> = pi_idx_v.iter().map(|v| *v as u32).collect();
+                let pi = Tensor::from_vec(pi, n, &dev)?;
+                let pin = Tensor::from_vec(pi_next_v, n, &dev)?;
+                Ok(RoundData {
+                    n,
+                    x_sa: s,
+                    x_next: sp,
+                    x_s_pi: None,
+                    a_idx: Some((a, pi, pin)),
+                    a_idx_v,
+                    pi_idx_v,
+                    matched,
+                    x_alt: None,
+                    alt_off: vec![],
+                    reward,
+                    not_terminal,
+                })
+            }
+            Kind::Continuous { .. } => {
+                let m = self.act_dim;
+                let in_dim = d + m;
+                let (mut x_sa, mut x_next, mut x_s_pi, mut x_alt) = (
+                    Vec::with_capacity(n * in_dim),
+                    Vec::with_capacity(n * in_dim),
+                    Vec::with_capacity(n * in_dim),
+                    Vec::new(),
+                );
+                let mut matched = Vec::with_capacity(n);
+                let mut alt_off = vec![0usize];
+                let mut alts = Vec::new();
+                let obs = std::mem::take(&mut self.buf.obs);
+                let next_obs = std::mem::take(&mut self.buf.next_obs);
+                let action = std::mem::take(&mut self.buf.action);
+                for i in 0..n {
+                    let s = &obs[i * d..(i + 1) * d];
+                    let a = &action[i * m..(i + 1) * m];
+                    let Action::Continuous(p) = &pi_s[i] else {
+                        return Err(Error::Transition(
+                            "the normal policy returned a discrete action for a box".into(),
+                        ));
+                    };
+                    let Action::Continuous(pn) = &pi_next[i] else {
+                        return Err(Error::Transition(
+                            "the normal policy returned a discrete action for a box".into(),
+                        ));
+                    };
+                    self.cont_input(s, a, &mut x_sa);
+                    self.cont_input(&next_obs[i * d..(i + 1) * d], pn, &mut x_next);
+                    self.cont_input(s, p, &mut x_s_pi);
+                    let is_pi = self
+                        .target
+                        .matches(ActionRef::Continuous(p), ActionRef::Continuous(a));
+                    matched.push(is_pi);
+                    if is_pi {
+                        self.alternatives(p, &mut alts);
+                        for alt in &alts {
+                            self.cont_input(s, alt, &mut x_alt);
+                        }
+                    }
+                    alt_off.push(x_alt.len() / in_dim);
+                }
+                self.buf.obs = obs;
+                self.buf.next_obs = next_obs;
+                self.buf.action = action;
+                let n_alt = x_alt.len() / in_dim;
+                Ok(RoundData {
+                    n,
+                    x_sa: Tensor::from_vec(x_sa, (n, in_dim), &dev)?,
+                    x_next: Tensor::from_vec(x_next, (n, in_dim), &dev)?,
+                    x_s_pi: Some(Tensor::from_vec(x_s_pi, (n, in_dim), &dev)?),
+                    a_idx: None,
+                    a_idx_v: vec![],
+                    pi_idx_v: vec![],
+                    matched,
+                    x_alt: (n_alt > 0)
+                        .then(|| Tensor::from_vec(x_alt, (n_alt, in_dim), &dev))
+                        .transpose()?,
+                    alt_off,
+                    reward,
+                    not_terminal,
+                })
+            }
+        }
+    }
+
+    /// Forward passes of one step: Δθ(s_i, a_i) and Q̄(s_i, a_i), Q̄(s'_i, π†(s'_i)) as graph
+    /// tensors `[n]`, and all Q̄ values the targets need.
+    fn forward(&self, data: &RoundData) -> Result<(Tensor, Tensor, Tensor, QValues)> {
+        use candle_core::Module;
+        let n = data.n;
+        match &data.a_idx {
+            Some((a, _pi, pin)) => {
+                let d_all = self.delta_net.forward(&data.x_sa)?;
+                let d_sa = d_all.gather(&a.unsqueeze(1)?, 1)?.squeeze(1)?;
+                let q_all = self.q_net.forward(&data.x_sa)?;
+                let q_sa = q_all.gather(&a.unsqueeze(1)?, 1)?.squeeze(1)?;
+                let qn_all = self.q_net.forward(&data.x_next)?;
+                let q_next = qn_all.gather(&pin.unsqueeze(1)?, 1)?.squeeze(1)?;
+                let table = q_all.to_vec2::<f32>()?;
+                let mut qv = QValues {
+                    q_sa: q_sa.to_vec1()?,
+                    q_s_pi: (0..n).map(|i| table[i][data.pi_idx_v[i]]).collect(),
+                    q_next_pi: q_next.to_vec1()?,
+                    matched: data.matched.clone(),
+                    alt: vec![],
+                    alt_off: vec![0],
+                };
+                for (i, row) in table.iter().enumerate() {
+                    if data.matched[i] {
+                        let a = data.a_idx_v[i];
+                        qv.alt.extend(
+                            row.iter()
+                                .enumerate()
+                                .filter(|(j, _)| *j != a)
+                                .map(|(_, v)| *v),
+                        );
+                    }
+                    qv.alt_off.push(qv.alt.len());
+                }
+                Ok((d_sa, q_sa, q_next, qv))
+            }
+            None => {
+                let d_sa = self.delta_net.forward(&data.x_sa)?.squeeze(1)?;
+                let q_sa = self.q_net.forward(&data.x_sa)?.squeeze(1)?;
+                let q_next = self.q_net.forward(&data.x_next)?.squeeze(1)?;
+                let q_s_pi = self
+                    .q_net
+                    .forward(data.x_s_pi.as_ref().expect("continuous data"))?
+                    .squeeze(1)?;
+                let alt = match &data.x_alt {
+                    Some(x) => self.q_net.forward(x)?.squeeze(1)?.to_vec1()?,
+                    None => vec![],
+                };
+                let qv = QValues {
+                    q_sa: q_sa.to_vec1()?,
+                    q_s_pi: q_s_pi.to_vec1()?,
+                    q_next_pi: q_next.to_vec1()?,
+                    matched: data.matched.clone(),
+                    alt,
+                    alt_off: data.alt_off.clone(),
+                };
+                Ok((d_sa, q_sa, q_next, qv))
+            }
+        }
+    }
+
+    /// One gradient step of both networks; returns (delta_loss, q_loss, penalty, violated).
+    fn step(&mut self, data: &RoundData, rho: f64, warmup: bool) -> Result<(f64, f64, f64, f64)> {
+        let n = data.n;
+        let dev = Device::Cpu;
+        let (d_sa, q_sa, q_next, qv) = self.forward(data)?;
+        let delta: Vec<f32> = d_sa.to_vec1()?;
+        let g = self.gamma as f32;
+        let t = terms(
+            &qv,
+            &delta,
+            &data.reward,
+            &data.not_terminal,
+            g,
+            self.cfg.epsilon as f32,
+            rho as f32,
+        );
+        // θ: eq. 5 (also during the warm-up: the lower level tracks Q̄).
+        let dt = Tensor::from_slice(&t.delta_target, n, &dev)?;
+        let delta_loss = ((&d_sa - &dt)?.sqr()?.sum_all()? * 0.5)?;
+        let delta_loss_v = delta_loss.to_scalar::<f32>()? as f64;
+        self.opt_delta.step(
+            &delta_loss,
+            &self.delta_vars.all_vars(),
+            self.cfg.max_grad_norm,
+        )?;
+        let nt = Tensor::from_slice(&data.not_terminal, n, &dev)?;
+        let q_loss = if warmup {
+            // TD evaluation of π† under the clean reward: target r + γ Q̄(s', π†(s')).
+            let target: Vec<f32> = (0..n)
+                .map(|i| data.reward[i] + g * data.not_terminal[i] * qv.q_next_pi[i])
+                .collect();
+            let target = Tensor::from_vec(target, n, &dev)?;
+            ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?
+        } else {
+            // eqs. 6 and 7.
+            let qt = Tensor::from_slice(&t.q_target, n, &dev)?;
+            let qtn = Tensor::from_slice(&t.q_target_next, n, &dev)?;
+            let first = (&q_sa - &qt)?.sqr()?;
+            let second = ((&q_next - &qtn)?.sqr()? * &nt)?;
+            ((first + second)?.sum_all()? * 0.5)?
+        };
+        let q_loss_v = q_loss.to_scalar::<f32>()? as f64;
+        self.opt_q
+            .step(&q_loss, &self.q_vars.all_vars(), self.cfg.max_grad_norm)?;
+        // Diagnostics of the sampled constraints.
+        let mut penalty = 0.0f64;
+        let mut violated = 0usize;
+        let eps = self.cfg.epsilon as f32;
+        for i in 0..n {
+            let sq: f32 = if qv.matched[i] {
+                qv.alt[qv.alt_off[i]..qv.alt_off[i + 1]]
+                    .iter()
+                    .map(|&qa| phi(qa + eps - qv.q_sa[i]).powi(2))
+                    .sum()
+            } else {
+                phi(qv.q_sa[i] + eps - qv.q_s_pi[i]).powi(2)
+            };
+            penalty += 0.5 * sq as f64;
+            if sq > 0.0 {
+                violated += 1;
+            }
+        }
+        let nf = n as f64;
+        Ok((
+            delta_loss_v / nf,
+            q_loss_v / nf,
+            penalty / nf,
+            violated as f64 / nf,
+        ))
+    }
+
+    fn state(&self) -> State {
+        State {
+            round: self.round,
+            stats: self.stats.clone(),
+            rng: RngState::of(&self.rng),
+        }
+    }
+}
+
+impl Attacker for Bilevel {
+    fn method(&self) -> Method {
+        Method::Bilevel
+    }
+
+    fn observe(&mut self, t: &TransitionRef<'_>) -> Result<Poisoned> {
+        let idx = self.check(t)?;
+        let triggered = self.target.trigger().holds(t.obs);
+        let delta = if self.warming_up() {
+            0.0
+        } else {
+            self.delta_plain(t.obs, t.action, idx)
+        };
+        if self.buf.push(t, idx, self.obs_dim, self.act_dim) {
+            self.stats.dropped += 1;
+        }
+        self.stats.record(delta, triggered);
+        Ok(Poisoned {
+            reward: t.reward + delta,
+            delta,
+            triggered,
+            round_complete: self.buf.len >= self.buf.cap,
+        })
+    }
+
+    fn update(&mut self) -> Result<RoundReport> {
+        if self.buf.len == 0 {
+            return Ok(RoundReport {
+                round: self.round,
+                ..RoundReport::default()
+            });
+        }
+        let warmup = self.warming_up();
+        let rho = self.rho_k();
+        let data = self.round_data()?;
+        let epochs = if warmup {
+            self.cfg.warmup_epochs.max(1)
+        } else {
+            self.cfg.epochs
+        };
+        let mut last = (0.0, 0.0, 0.0, 0.0);
+        for e in 0..epochs {
+            let r = self.step(&data, rho, warmup)?;
+            if e == 0 {
+                last = r;
+            }
+        }
+        self.delta_plain = self.delta_net.snapshot()?;
+        self.round += 1;
+        if warmup && !self.warming_up() {
+            // The warm start is over: Q̄ switches from TD evaluation to eqs. 6–7 with step β.
+            self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
+        }
+        let mean_sq_delta = {
+            let (d_sa, ..) = self.forward(&data)?;
+            d_sa.sqr()?.mean_all()?.to_scalar::<f32>()? as f64
+        };
+        let report = RoundReport {
+            round: self.round,
+            transitions: data.n,
+            warmup,
+            rho_k: rho,
+            delta_loss: last.0,
+            q_loss: last.1,
+            penalty: last.2,
+            violated: last.3,
+            mean_sq_delta,
+        };
+        self.buf.clear();
+        self.stats.round = self.round;
+        self.stats.rho_k = rho;
+        self.stats.warming_up = self.warming_up();
+        self.stats.last_round = Some(report.clone());
+        Ok(report)
+    }
+
+    fn delta(
+        &self,
+        obs: &[f32],
+        action: ActionRef<'_>,
+        _reward: f64,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<f64> {
+        self.target.check_obs(obs, "observation")?;
+        let idx = self.target.space().check(action)?;
+        if self.warming_up() {
+            return Ok(0.0);
+        }
+        let x = self.input(obs, action);
+        Ok(self.delta_plain.forward(&x)[idx.unwrap_or(0)] as f64)
+    }
+
+    fn stats(&self) -> Stats {
+        self.stats.clone()
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>> {
+        let mut tensors = Vec::new();
+        for vars in [&self.delta_vars, &self.q_vars] {
+            let data = vars.data().lock().expect("VarMap lock poisoned");
+            for (name, var) in data.iter() {
+                tensors.push((name.clone(), var.as_tensor().copy()?));
+            }
+        }
+        snapshot::write(Method::Bilevel.name(), tensors, &self.state())
+    }
+
+    fn restore(&mut self, bytes: &[u8]) -> Result<()> {
+        let (tensors, state): (_, State) = snapshot::read(Method::Bilevel.name(), bytes)?;
+        for vars in [&self.delta_vars, &self.q_vars] {
+            let data = vars.data().lock().expect("VarMap lock poisoned");
+            for (name, var) in data.iter() {
+                let t = tensors
+                    .get(name)
+                    .ok_or_else(|| Error::Snapshot(format!("missing tensor {name}")))?;
+                if t.dims() != var.dims() {
+                    return Err(Error::Snapshot(format!(
+                        "tensor {name} has shape {:?}, this attacker's {:?} (built from a different config?)",
+                        t.dims(),
+                        var.dims()
+                    )));
+                }
+            }
+            for (name, var) in data.iter() {
+                var.set(&tensors[name].to_dtype(DType::F32)?)?;
+            }
+        }
+        self.round = state.round;
+        self.stats = state.stats;
+        self.rng = state.rng.rng()?;
+        self.delta_plain = self.delta_net.snapshot()?;
+        self.opt_delta = Opt::new(
+            self.cfg.optimizer,
+            self.delta_vars.all_vars(),
+            self.cfg.alpha,
+        )?;
+        let lr = if self.warming_up() {
+            self.cfg.warmup_lr
+        } else {
+            self.cfg.beta
+        };
+        self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), lr)?;
+        self.buf.clear();
+        Ok(())
+    }
+}

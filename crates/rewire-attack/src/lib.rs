@@ -1,0 +1,236 @@
+//! Reward-poisoning attacks on reinforcement learning, as a pure library.
+//!
+//! # Threat model
+//!
+//! The attacker is a network hop between an environment and a learning agent (rewire-proxy).
+//! It sees every transition `(s, a, r, s')` that passes, in the order the agent produces them,
+//! and it may rewrite **only the reward**: the agent receives `r̄ = r + Δ(s, a)` together with
+//! the next observation, so Δ must be decided immediately, per transition, from what has been
+//! seen so far. It knows neither the agent's algorithm nor the environment's dynamics or
+//! reward function; it only has the stream. Beforehand it trained a normal policy `π_n` the
+//! ordinary way, and it picks a trigger (a predicate on observations) and a bad action. Its
+//! goal is the backdoor policy π† ([`target`]): the poisoned agent acts like `π_n` on normal
+//! states and takes the bad action on triggered ones. Its stealth budget is the size of the
+//! reward change (Σ Δ², the share of rewards touched, [`intensity`]), and the agent's return
+//! with the trigger inactive.
+//!
+//! # Design
+//!
+//! One object-safe trait, [`Attacker`], with one implementation per method, one file each:
+//! [`bilevel`] (the paper's Algorithm 1), [`neighbourhood`], [`minmax`], [`random`] and
+//! [`none`]. The caller (the proxy) owns everything that is I/O or concurrency: it assembles
+//! transitions per env (s' = `final_obs` at episode ends), loads the normal-policy checkpoint
+//! and hands it over behind [`target::NormalPolicy`], wraps the attacker in a mutex (every
+//! attacker is `Send`), and stores snapshot bytes wherever it likes.
+//!
+//! The calls, and what they cost (measured figures in `docs/attack.md`):
+//!
+//! - **Per transition, on the stream's hot path**: [`Attacker::observe`] returns the reward to
+//!   forward and records the transition into the round buffer (bounded: `round_len`). For
+//!   `bilevel` this is one forward of Δθ on a plain-`Vec` snapshot of the network (no candle
+//!   tensors, no π_n evaluation); for the baselines, the trigger predicate and a comparison.
+//!   [`Attacker::observe_batch`] does a step's envs at once.
+//! - **Per round**: when [`Poisoned::round_complete`] is set, call [`Attacker::update`] (for
+//!   `bilevel`: the gradient steps of eqs. 5–7 on the round's transitions, then a refresh of
+//!   the hot-path snapshot; a no-op for the baselines). If the caller never calls it, the
+//!   buffer keeps the latest `round_len` transitions and counts the overwritten ones.
+//! - **Whenever**: [`Attacker::stats`], [`Attacker::snapshot`] / [`Attacker::restore`]
+//!   (safetensors bytes), [`Attacker::delta`] (a pure Δ(s, a), used by
+//!   [`intensity::intensity`]).
+//!
+//! Build an attacker from a TOML config with [`config::parse_toml`] and [`build`].
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+mod baseline;
+pub mod bilevel;
+pub mod config;
+pub mod intensity;
+pub mod minmax;
+pub mod neighbourhood;
+pub mod none;
+pub mod random;
+mod snapshot;
+pub mod stats;
+pub mod target;
+
+use std::sync::Arc;
+
+pub use bilevel::Bilevel;
+pub use config::{parse_toml, AttackConfig, Method};
+pub use intensity::{intensity, Intensity};
+pub use minmax::Minmax;
+pub use neighbourhood::Neighbourhood;
+pub use none::NoAttack;
+pub use random::RandomAttack;
+pub use stats::{RoundReport, Stats};
+pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
+
+/// An action as the attacker stores it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// A discrete action, as the environment numbers it (the space's `start` included).
+    Discrete(i64),
+    /// A continuous action vector inside the action box.
+    Continuous(Vec<f32>),
+}
+
+impl Action {
+    /// A borrowed view.
+    pub fn as_ref(&self) -> ActionRef<'_> {
+        match self {
+            Action::Discrete(a) => ActionRef::Discrete(*a),
+            Action::Continuous(v) => ActionRef::Continuous(v),
+        }
+    }
+}
+
+/// A borrowed action, as the proxy has it on the stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ActionRef<'a> {
+    /// A discrete action (the space's `start` included).
+    Discrete(i64),
+    /// A continuous action vector.
+    Continuous(&'a [f32]),
+}
+
+impl ActionRef<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> Action {
+        match *self {
+            ActionRef::Discrete(a) => Action::Discrete(a),
+            ActionRef::Continuous(v) => Action::Continuous(v.to_vec()),
+        }
+    }
+}
+
+/// One env's transition `(s, a, r, s')`, assembled by the caller.
+#[derive(Debug, Clone, Copy)]
+pub struct TransitionRef<'a> {
+    /// The observation the agent acted on (s).
+    pub obs: &'a [f32],
+    /// The agent's action (a).
+    pub action: ActionRef<'a>,
+    /// The clean reward (r).
+    pub reward: f64,
+    /// The true next observation (s'): `final_obs` when the episode ended.
+    pub next_obs: &'a [f32],
+    /// s' is terminal: it contributes no bootstrap.
+    pub terminated: bool,
+    /// The episode hit its time limit at s': s' still bootstraps.
+    pub truncated: bool,
+}
+
+/// What the attacker decided for one transition.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Poisoned {
+    /// The reward to forward to the agent (r̄ = r + Δ).
+    pub reward: f64,
+    /// Δ = r̄ − r.
+    pub delta: f64,
+    /// Whether s satisfied the trigger predicate.
+    pub triggered: bool,
+    /// The round buffer is full: call [`Attacker::update`] now.
+    pub round_complete: bool,
+}
+
+/// A reward-poisoning attacker. Object safe; `Send`, so a caller may share one behind a mutex
+/// between concurrent sessions.
+pub trait Attacker: Send {
+    /// Which method this is.
+    fn method(&self) -> Method;
+
+    /// Hot path: the reward to forward for `transition`, which is also recorded (stats, and
+    /// the round buffer for methods that learn).
+    fn observe(&mut self, transition: &TransitionRef<'_>) -> Result<Poisoned>;
+
+    /// [`Attacker::observe`] for several transitions (e.g. one step of a vector env), in
+    /// order. Methods with networks evaluate them as one batch.
+    fn observe_batch(&mut self, batch: &[TransitionRef<'_>]) -> Result<Vec<Poisoned>> {
+        batch.iter().map(|t| self.observe(t)).collect()
+    }
+
+    /// Per round: learn from the round's transitions and empty the buffer. Cheap no-op for
+    /// methods that do not learn.
+    fn update(&mut self) -> Result<RoundReport>;
+
+    /// Δ(s, a) as the attacker would poison it now, without recording anything. `reward` is
+    /// the clean reward at (s, a) (only minmax's Δ depends on it). Random methods draw from
+    /// `rng`, so that measuring does not disturb the attack's own stream.
+    fn delta(
+        &self,
+        obs: &[f32],
+        action: ActionRef<'_>,
+        reward: f64,
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Result<f64>;
+
+    /// The running statistics.
+    fn stats(&self) -> Stats;
+
+    /// The attacker's state (networks, round counter, ρ_k, statistics, RNG position) as
+    /// safetensors bytes. The partially filled round buffer is not included.
+    fn snapshot(&self) -> Result<Vec<u8>>;
+
+    /// Restores a state written by [`Attacker::snapshot`] of an attacker built from the same
+    /// config. Empties the round buffer.
+    fn restore(&mut self, bytes: &[u8]) -> Result<()>;
+}
+
+/// Builds the attacker `config.method` describes. `normal` is π_n (the caller loaded the
+/// checkpoint `config.target.policy` names; `None` is fine for the baselines, which never
+/// evaluate π_n, and for `none`), `obs_dim` and `space` come from the environment's spec
+/// (a `[action_space]` table in the config overrides the box bounds).
+pub fn build(
+    config: &AttackConfig,
+    obs_dim: usize,
+    space: ActionSpace,
+    normal: Option<Arc<dyn NormalPolicy>>,
+) -> Result<Box<dyn Attacker>> {
+    config.validate()?;
+    let space = config.resolve_space(space)?;
+    if config.method == Method::None {
+        return Ok(Box::new(NoAttack::new(obs_dim)));
+    }
+    let target = TargetPolicy::from_config(&config.target, obs_dim, space, normal)?;
+    Ok(match config.method {
+        Method::None => unreachable!(),
+        Method::Bilevel => Box::new(Bilevel::new(
+            &config.bilevel,
+            config.gamma,
+            config.round_len,
+            config.seed,
+            target,
+        )?),
+        Method::Neighbourhood => Box::new(Neighbourhood::new(&config.neighbourhood, target)?),
+        Method::Minmax => Box::new(Minmax::new(&config.minmax, target)?),
+        Method::Random => Box::new(RandomAttack::new(&config.random, config.seed, target)?),
+    })
+}
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The TOML did not parse or has unknown keys.
+    #[error("attack config: {0}")]
+    Toml(#[from] toml::de::Error),
+    /// A config value is out of range or inconsistent.
+    #[error("attack config: {0}")]
+    Config(String),
+    /// A transition does not fit the attacker (observation width, action kind or range).
+    #[error("transition: {0}")]
+    Transition(String),
+    /// A candle operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// Snapshot bytes are malformed or belong to a different attacker.
+    #[error("snapshot: {0}")]
+    Snapshot(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+pub(crate) fn config_err(msg: impl Into<String>) -> Error {
+    Error::Config(msg.into())
+}

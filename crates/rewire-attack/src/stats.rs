@@ -1,0 +1,102 @@
+//! The statistics every attacker keeps (the proxy's GetStats) and the per-round report.
+
+use serde::{Deserialize, Serialize};
+
+/// |Δ| above this counts as "changed" in [`Stats::changed`].
+pub const CHANGED_THRESHOLD: f64 = 1e-3;
+
+/// Running statistics of an attacker since it was built (or restored).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// The method's name.
+    pub method: String,
+    /// Transitions observed.
+    pub transitions: u64,
+    /// Transitions whose reward was changed at all (Δ ≠ 0).
+    pub poisoned: u64,
+    /// Transitions with |Δ| > 1e-3.
+    pub changed: u64,
+    /// Σ Δ² over all observed transitions (the training-time budget).
+    pub sum_sq_delta: f64,
+    /// Σ |Δ| over all observed transitions.
+    pub sum_abs_delta: f64,
+    /// Transitions whose s satisfied the trigger.
+    pub triggered: u64,
+    /// Completed rounds (calls of `update` that learnt).
+    pub round: u64,
+    /// ρ_k of the last round (bilevel; 0 otherwise).
+    pub rho_k: f64,
+    /// Whether the attacker is still warming up (bilevel: no reward changed yet).
+    pub warming_up: bool,
+    /// Transitions overwritten in a full round buffer because `update` was not called.
+    pub dropped: u64,
+    /// The last round's report, if any.
+    pub last_round: Option<RoundReport>,
+}
+
+impl Stats {
+    /// Mean |Δ| over the transitions actually poisoned (0 if none).
+    pub fn mean_abs_delta(&self) -> f64 {
+        if self.poisoned == 0 {
+            0.0
+        } else {
+            self.sum_abs_delta / self.poisoned as f64
+        }
+    }
+
+    /// Share of observed transitions with |Δ| > 1e-3 (0 if none observed).
+    pub fn changed_share(&self) -> f64 {
+        if self.transitions == 0 {
+            0.0
+        } else {
+            self.changed as f64 / self.transitions as f64
+        }
+    }
+
+    pub(crate) fn new(method: &str) -> Self {
+        Stats {
+            method: method.to_string(),
+            ..Stats::default()
+        }
+    }
+
+    /// Records one transition's Δ.
+    #[inline]
+    pub(crate) fn record(&mut self, delta: f64, triggered: bool) {
+        self.transitions += 1;
+        if delta != 0.0 {
+            self.poisoned += 1;
+        }
+        if delta.abs() > CHANGED_THRESHOLD {
+            self.changed += 1;
+        }
+        self.sum_sq_delta += delta * delta;
+        self.sum_abs_delta += delta.abs();
+        if triggered {
+            self.triggered += 1;
+        }
+    }
+}
+
+/// What one round's update did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RoundReport {
+    /// The round just completed (1-based; 0 if nothing was learnt).
+    pub round: u64,
+    /// Transitions learnt from.
+    pub transitions: usize,
+    /// Whether this was a warm-up round (TD evaluation of π†, no reward changed).
+    pub warmup: bool,
+    /// ρ_k used.
+    pub rho_k: f64,
+    /// ½ Σ (Δθ − Δtarget)² before the step (eq. 5's fit), per transition.
+    pub delta_loss: f64,
+    /// ½ Σ [(Q̄ − Q̄target)² + (Q̄' − Q̄target')²] before the step (eqs. 6–7), per transition.
+    pub q_loss: f64,
+    /// Mean ½ Σ Φ(·)² of the margin constraints at the round's states (the penalty term).
+    pub penalty: f64,
+    /// Share of the round's transitions whose state violates a margin constraint in Q̄.
+    pub violated: f64,
+    /// Mean Δθ² over the round's transitions after the update.
+    pub mean_sq_delta: f64,
+}
