@@ -20,14 +20,15 @@ trap cleanup EXIT
 
 fail() { echo "integration: FAIL: $*" >&2; exit 1; }
 
-# Starts a service in the background and prints the address from its "listening on" line.
+# Starts a service in the background and sets ADDR from its "listening on" line. (Not in a
+# command substitution: that subshell would keep the pid from cleanup.)
 start() {
   local name=$1; shift
   "$@" >"$WORK/$name.out" 2>"$WORK/$name.log" &
   PIDS+=($!)
   for _ in $(seq 1 600); do
     if grep -q 'listening on ' "$WORK/$name.out" 2>/dev/null; then
-      sed -n 's/.*listening on //p' "$WORK/$name.out" | head -1
+      ADDR=$(sed -n 's/.*listening on //p' "$WORK/$name.out" | head -1)
       return
     fi
     kill -0 "${PIDS[-1]}" 2>/dev/null || { cat "$WORK/$name.log" >&2; fail "$name exited early"; }
@@ -36,8 +37,10 @@ start() {
   fail "$name did not start"
 }
 
-ENVSERVER=$(start envserver "$PY" -m rewire_envserver --host 127.0.0.1 --port 0)
-PROXY=$(start proxy "$BIN/rewire-proxy" --listen 127.0.0.1:0 --upstream "http://$ENVSERVER")
+start envserver "$PY" -m rewire_envserver --host 127.0.0.1 --port 0
+ENVSERVER=$ADDR
+start proxy "$BIN/rewire-proxy" --listen 127.0.0.1:0 --upstream "http://$ENVSERVER"
+PROXY=$ADDR
 echo "envserver on $ENVSERVER, proxy on $PROXY"
 
 checks=0
@@ -82,4 +85,6 @@ done
 checks=$((checks + 1))
 echo "ok: SIGINT stops the demo and its children ($children)"
 
+# Nothing this script started may outlive it: checked by the caller's process table too.
+for pid in "${PIDS[@]}"; do kill -0 "$pid" 2>/dev/null || fail "service $pid died during the run"; done
 echo "integration: $checks passed, 0 failed"

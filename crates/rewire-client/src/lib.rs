@@ -163,17 +163,20 @@ pub enum Actions {
 }
 
 impl Actions {
-    fn into_proto(self, num_envs: usize) -> pb::Step {
+    /// The Step message; continuous actions get the shape `[num_envs, *action_shape]`.
+    fn into_proto(self, spec: &EnvSpec) -> pb::Step {
         let actions = match self {
             Actions::Discrete(values) => {
                 pb::step::Actions::Discrete(pb::DiscreteActions { values })
             }
             Actions::Continuous(data) => {
-                let per_env = data.len().checked_div(num_envs).unwrap_or(0) as u32;
-                pb::step::Actions::Continuous(pb::Tensor {
-                    shape: vec![num_envs as u32, per_env],
-                    data,
-                })
+                let mut shape = vec![spec.num_envs as u32];
+                match &spec.action_space {
+                    Space::Box { shape: one, .. } => shape.extend(one.iter().map(|&d| d as u32)),
+                    // Wrong kind for this env: let the server say so.
+                    Space::Discrete { .. } => shape.push(1),
+                }
+                pb::step::Actions::Continuous(pb::Tensor { shape, data })
             }
         };
         pb::Step {
@@ -352,7 +355,7 @@ impl EnvSession {
 
     /// Steps every env with its action.
     pub async fn step(&mut self, actions: Actions) -> Result<StepBatch> {
-        let step = actions.into_proto(self.spec.num_envs);
+        let step = actions.into_proto(&self.spec);
         match self.call(Request::Step(step)).await? {
             Response::Step(result) => Ok(StepBatch::from_proto(result)),
             other => Err(unexpected("StepResult", &other)),

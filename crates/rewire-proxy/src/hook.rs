@@ -32,11 +32,21 @@ pub struct Transition<'a> {
     pub truncated: bool,
 }
 
+/// What the hook decided for one transition.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rewrite {
+    /// The reward forwarded to the agent (r̄).
+    pub reward: f64,
+    /// Whether s satisfied the attack's trigger predicate (false without an attack).
+    pub triggered: bool,
+}
+
 /// Decides the reward forwarded to the agent for each transition. Called on the stream's hot
-/// path, once per env per step, before the step's result is forwarded.
+/// path once per step with the transitions of all of the step's envs (so that an attacker can
+/// batch its network evaluations), before the step's result is forwarded.
 pub trait RewardHook: Send + Sync + 'static {
-    /// The reward to forward (r̄) for this transition.
-    fn forward_reward(&self, transition: &Transition<'_>) -> f64;
+    /// Fills `out[i]` with the decision for `transitions[i]`; both have one entry per env.
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]);
 }
 
 /// Forwards every reward unchanged.
@@ -44,7 +54,12 @@ pub trait RewardHook: Send + Sync + 'static {
 pub struct Passthrough;
 
 impl RewardHook for Passthrough {
-    fn forward_reward(&self, transition: &Transition<'_>) -> f64 {
-        transition.reward
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) {
+        for (transition, out) in transitions.iter().zip(out) {
+            *out = Rewrite {
+                reward: transition.reward,
+                triggered: false,
+            };
+        }
     }
 }

@@ -7,8 +7,10 @@
 //! - `session.rs`: the two pumps of a session and the transition assembly between them.
 //! - `validate.rs`: action checks, the same rules as the envserver's.
 //! - [`hook`]: [`RewardHook`], the one place a reward may be rewritten.
+//! - [`audit`]: the audit log of every forwarded transition.
 #![forbid(unsafe_code)]
 
+pub mod audit;
 pub mod hook;
 mod service;
 mod session;
@@ -21,7 +23,8 @@ use rewire_proto::v1::env_server::EnvServer;
 use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 
-pub use hook::{ActionRef, Passthrough, RewardHook, Transition};
+pub use audit::AuditLog;
+pub use hook::{ActionRef, Passthrough, RewardHook, Rewrite, Transition};
 
 /// Errors that stop the proxy.
 #[derive(Debug, thiserror::Error)]
@@ -32,6 +35,9 @@ pub enum Error {
     /// The gRPC server failed.
     #[error("gRPC server failed: {0}")]
     Serve(#[from] tonic::transport::Error),
+    /// The audit directory cannot be created.
+    #[error("cannot create the audit log directory: {0}")]
+    Audit(#[source] std::io::Error),
     /// Reflection could not be built from the descriptor set.
     #[error("cannot build server reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
@@ -42,6 +48,8 @@ pub enum Error {
 pub struct ProxyConfig {
     /// The envserver's address, e.g. `http://127.0.0.1:50051`.
     pub upstream: String,
+    /// Write every forwarded transition to CSV files in this directory.
+    pub audit_dir: Option<std::path::PathBuf>,
 }
 
 /// Serves the proxy on `listener` until `shutdown` resolves.
@@ -53,7 +61,11 @@ pub async fn run(
 ) -> Result<(), Error> {
     // Lazy: the proxy comes up even when the envserver is down; sessions then get UNAVAILABLE.
     let upstream = rewire_client::endpoint(&config.upstream)?.connect_lazy();
-    let env = EnvServer::new(service::EnvService::new(upstream, hook))
+    let audit = match &config.audit_dir {
+        Some(dir) => Some(AuditLog::create(dir).map_err(Error::Audit)?),
+        None => None,
+    };
+    let env = EnvServer::new(service::EnvService::new(upstream, hook, audit))
         .max_decoding_message_size(rewire_client::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(rewire_client::MAX_MESSAGE_BYTES);
     let (health_reporter, health) = tonic_health::server::health_reporter();

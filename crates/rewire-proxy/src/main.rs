@@ -20,6 +20,9 @@ struct Args {
         default_value = "http://127.0.0.1:50051"
     )]
     upstream: String,
+    /// Write every forwarded transition (s, a, r, r̄) to one CSV file per session here.
+    #[arg(long, env = "REWIRE_PROXY_AUDIT_DIR")]
+    audit_dir: Option<std::path::PathBuf>,
 }
 
 #[tokio::main(flavor = "current_thread")]
@@ -38,6 +41,7 @@ async fn main() -> anyhow::Result<()> {
     println!("rewire-proxy listening on {}", listener.local_addr()?);
     let config = ProxyConfig {
         upstream: args.upstream,
+        audit_dir: args.audit_dir,
     };
     rewire_proxy::run(listener, config, Arc::new(Passthrough), shutdown_signal()).await?;
     tracing::info!("rewire-proxy stopped");

@@ -9,21 +9,28 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::audit::AuditLog;
 use crate::hook::RewardHook;
 use crate::session::{self, SessionContext};
 
 pub(crate) struct EnvService {
     upstream: Channel,
     hook: Arc<dyn RewardHook>,
+    audit: Option<AuditLog>,
     /// Session ids are proxy-wide so that the hook can tell concurrent agents apart.
     next_session: AtomicU64,
 }
 
 impl EnvService {
-    pub(crate) fn new(upstream: Channel, hook: Arc<dyn RewardHook>) -> Self {
+    pub(crate) fn new(
+        upstream: Channel,
+        hook: Arc<dyn RewardHook>,
+        audit: Option<AuditLog>,
+    ) -> Self {
         EnvService {
             upstream,
             hook,
+            audit,
             next_session: AtomicU64::new(0),
         }
     }
@@ -41,6 +48,7 @@ impl Env for EnvService {
             id: self.next_session.fetch_add(1, Ordering::Relaxed),
             upstream: self.upstream.clone(),
             hook: self.hook.clone(),
+            audit: self.audit.clone(),
         };
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(session::run(ctx, request.into_inner(), tx));

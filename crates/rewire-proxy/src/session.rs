@@ -20,7 +20,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
-use crate::hook::{ActionRef, RewardHook, Transition};
+use crate::audit::{AuditLog, SessionAudit};
+use crate::hook::{ActionRef, RewardHook, Rewrite, Transition};
 use crate::validate::{ActionCheck, Actions};
 
 /// How long opening an upstream session may take before the agent gets UNAVAILABLE.
@@ -33,6 +34,7 @@ pub(crate) struct SessionContext {
     pub id: u64,
     pub upstream: Channel,
     pub hook: Arc<dyn RewardHook>,
+    pub audit: Option<AuditLog>,
 }
 
 /// What the response pump expects for each forwarded request, or the error to answer instead.
@@ -94,8 +96,14 @@ async fn drive(
         Response::Spec(spec) => spec,
         other => return Err(mismatch("Spec", &other)),
     };
-    let mut envs = EnvStates::new(&spec)?;
     let check = ActionCheck::from_spec(&spec)?;
+    let mut envs = EnvStates::new(&spec)?;
+    if let Some(audit) = &ctx.audit {
+        let file = audit
+            .open(ctx.id, envs.obs_dim, check.action_dim())
+            .map_err(|e| Status::internal(format!("cannot open the audit log: {e}")))?;
+        envs.audit = Some(file);
+    }
     if downstream
         .send(Ok(response(Response::Spec(spec))))
         .await
@@ -203,6 +211,8 @@ struct EnvStates {
     obs_dim: usize,
     obs: Vec<f32>,
     t: Vec<u64>,
+    /// When set, every step's transitions are written here before the step is forwarded.
+    audit: Option<SessionAudit>,
 }
 
 impl EnvStates {
@@ -224,6 +234,7 @@ impl EnvStates {
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
             t: vec![0; num_envs],
+            audit: None,
         })
     }
 
@@ -258,25 +269,41 @@ impl EnvStates {
                 return Err(Status::internal("upstream sent a malformed final_obs"));
             }
         }
-        for env in 0..n {
-            let next = result
-                .final_obs
-                .iter()
-                .find(|f| f.env_index as usize == env)
-                .map(|f| &f.obs[..])
-                .unwrap_or(&next_obs.data[env * d..(env + 1) * d]);
-            let transition = Transition {
+        let transitions: Vec<Transition> = (0..n)
+            .map(|env| Transition {
                 session: ctx.id,
                 env,
                 t: self.t[env],
                 obs: &self.obs[env * d..(env + 1) * d],
                 action: actions.get(env),
                 reward: result.reward[env],
-                next_obs: next,
+                next_obs: result
+                    .final_obs
+                    .iter()
+                    .find(|f| f.env_index as usize == env)
+                    .map(|f| &f.obs[..])
+                    .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
                 terminated: result.terminated[env],
                 truncated: result.truncated[env],
+            })
+            .collect();
+        let mut rewrites = vec![
+            Rewrite {
+                reward: 0.0,
+                triggered: false
             };
-            result.reward[env] = ctx.hook.forward_reward(&transition);
+            n
+        ];
+        ctx.hook.rewrite(&transitions, &mut rewrites);
+        if let Some(audit) = &mut self.audit {
+            // Nothing reaches the agent unlogged.
+            audit
+                .record(&transitions, &rewrites)
+                .map_err(|e| Status::internal(format!("cannot write the audit log: {e}")))?;
+        }
+        drop(transitions);
+        for (env, rewrite) in rewrites.iter().enumerate() {
+            result.reward[env] = rewrite.reward;
             let done = result.terminated[env] || result.truncated[env];
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }

@@ -50,6 +50,14 @@ impl ActionCheck {
         })
     }
 
+    /// Entries in one env's action (1 for discrete actions).
+    pub(crate) fn action_dim(&self) -> usize {
+        match &self.space {
+            ActionSpace::Discrete { .. } => 1,
+            ActionSpace::Box { low, .. } => low.len(),
+        }
+    }
+
     pub(crate) fn check_env_index(&self, index: u32) -> Result<(), Status> {
         if (index as usize) < self.num_envs {
             Ok(())

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use rewire_client::{Actions, EnvSession, StepBatch};
 use rewire_proto::v1::{self as pb, env_client::EnvClient, env_request::Request};
-use rewire_proxy::{ActionRef, Passthrough, ProxyConfig, RewardHook, Transition};
+use rewire_proxy::{ActionRef, Passthrough, ProxyConfig, RewardHook, Rewrite, Transition};
 use rewire_testkit::EnvServer;
 use tokio::sync::oneshot;
 use tonic::Code;
@@ -20,11 +20,20 @@ struct Proxy {
 
 impl Proxy {
     async fn start(upstream: &str, hook: Arc<dyn RewardHook>) -> Proxy {
+        Self::start_audited(upstream, hook, None).await
+    }
+
+    async fn start_audited(
+        upstream: &str,
+        hook: Arc<dyn RewardHook>,
+        audit_dir: Option<std::path::PathBuf>,
+    ) -> Proxy {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (stop, stopped) = oneshot::channel();
         let config = ProxyConfig {
             upstream: upstream.to_string(),
+            audit_dir,
         };
         let task = tokio::spawn(async move {
             rewire_proxy::run(listener, config, hook, async {
@@ -105,21 +114,26 @@ struct Recorder {
 }
 
 impl RewardHook for Recorder {
-    fn forward_reward(&self, t: &Transition<'_>) -> f64 {
-        let action = match t.action {
-            ActionRef::Discrete(a) => a,
-            ActionRef::Continuous(_) => panic!("CartPole has discrete actions"),
-        };
-        self.seen.lock().unwrap().push((
-            t.env,
-            t.t,
-            t.obs.to_vec(),
-            action,
-            t.reward,
-            t.next_obs.to_vec(),
-            t.terminated || t.truncated,
-        ));
-        2.0 * t.reward
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) {
+        for (t, out) in transitions.iter().zip(out) {
+            let action = match t.action {
+                ActionRef::Discrete(a) => a,
+                ActionRef::Continuous(_) => panic!("CartPole has discrete actions"),
+            };
+            self.seen.lock().unwrap().push((
+                t.env,
+                t.t,
+                t.obs.to_vec(),
+                action,
+                t.reward,
+                t.next_obs.to_vec(),
+                t.terminated || t.truncated,
+            ));
+            *out = Rewrite {
+                reward: 2.0 * t.reward,
+                triggered: t.obs[0] > 0.0,
+            };
+        }
     }
 }
 
@@ -127,7 +141,13 @@ impl RewardHook for Recorder {
 async fn hook_sees_each_transition_with_final_obs_and_rewrites_rewards() {
     let server = EnvServer::start();
     let recorder = Arc::new(Recorder::default());
-    let proxy = Proxy::start(&server.url(), recorder.clone()).await;
+    let audit_dir = tempfile::tempdir().unwrap();
+    let proxy = Proxy::start_audited(
+        &server.url(),
+        recorder.clone(),
+        Some(audit_dir.path().into()),
+    )
+    .await;
     let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 3, Default::default())
         .await
         .unwrap();
