@@ -1,7 +1,7 @@
 //! Generated code for the rewire wire protocol (proto/rewire/v1). Nothing hand-written lives here.
 #![forbid(unsafe_code)]
 
-/// `rewire.v1`: the Env service and its messages.
+/// `rewire.v1`: every rewire service (Env, Attack, Learner) and its messages.
 pub mod v1 {
     #![allow(missing_docs, clippy::all)]
     tonic::include_proto!("rewire.v1");
