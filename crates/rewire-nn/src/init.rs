@@ -25,10 +25,12 @@ pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut impl Rng) -> Ve
         .map(|_| (0..n).map(|_| standard_normal(rng)).collect())
         .collect();
     for j in 0..m {
-        for k in 0..j {
-            let dot: f64 = (0..n).map(|i| columns[j][i] * columns[k][i]).sum();
-            for i in 0..n {
-                columns[j][i] -= dot * columns[k][i];
+        let (done, rest) = columns.split_at_mut(j);
+        let col = &mut rest[0];
+        for prev in done.iter() {
+            let dot: f64 = col.iter().zip(prev).map(|(a, b)| a * b).sum();
+            for (c, p) in col.iter_mut().zip(prev) {
+                *c -= dot * p;
             }
         }
         let norm = columns[j].iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -142,4 +144,37 @@ mod tests {
         check(3, 64);
         check(17, 17);
     }
+}
+
+/// PyTorch's default `nn.Linear` init, seeded: weights and biases uniform in ±1/√fan_in.
+/// (candle's CPU RNG cannot be seeded, so reproducible runs re-initialise with this or
+/// [`orthogonal_mlp`].)
+pub fn uniform_fan_in_mlp(
+    varmap: &VarMap,
+    prefix: &str,
+    mlp: &Mlp,
+    rng: &mut impl Rng,
+) -> candle_core::Result<()> {
+    let data = varmap.data().lock().expect("VarMap lock poisoned");
+    for name in Mlp::layer_names(mlp.layers().len() - 1) {
+        let full = if prefix.is_empty() {
+            name
+        } else {
+            format!("{prefix}.{name}")
+        };
+        let weight = data
+            .get(&format!("{full}.weight"))
+            .ok_or_else(|| candle_core::Error::Msg(format!("no variable {full}.weight")))?;
+        let (rows, cols) = weight.dims2()?;
+        let bound = 1.0 / (cols as f32).sqrt();
+        let w: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-bound..bound))
+            .collect();
+        weight.set(&Tensor::from_vec(w, (rows, cols), &Device::Cpu)?)?;
+        if let Some(bias) = data.get(&format!("{full}.bias")) {
+            let b: Vec<f32> = (0..rows).map(|_| rng.random_range(-bound..bound)).collect();
+            bias.set(&Tensor::from_vec(b, rows, &Device::Cpu)?)?;
+        }
+    }
+    Ok(())
 }

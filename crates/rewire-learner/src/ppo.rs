@@ -1,0 +1,587 @@
+//! PPO (Schulman et al. 2017) for continuous actions, CleanRL `ppo_continuous_action.py` style:
+//! read it top to bottom. Every detail of "The 37 implementation details of PPO" that matters
+//! for MuJoCo is here and visible: vectorised envs, GAE, clipped surrogate, advantage
+//! normalisation, state-independent log-std, orthogonal init, running observation
+//! normalisation with clipping, reward scaling, learning-rate annealing, global gradient-norm
+//! clipping, optional clipped value loss and `target_kl` early stop. Time-limit truncations
+//! bootstrap from the value of the true final observation (SB3 does this, CleanRL does not).
+//!
+//! Acting uses plain-`Vec` snapshots of the networks (no tensor allocation per step); learning
+//! uses candle.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use rand::{rngs::StdRng, seq::SliceRandom, SeedableRng};
+use rewire_client::{Actions, Space};
+use rewire_nn::checkpoint::{
+    build_networks, NetworkDesc, Networks, Sidecar, ACTOR_PREFIX, CRITIC_PREFIX, FORMAT_VERSION,
+};
+use rewire_nn::grad::clip_grad_norm;
+use rewire_nn::init::{orthogonal_mlp, uniform_fan_in_mlp};
+use rewire_nn::{Activation, Checkpoint, RunningNormalizer};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
+use crate::env::{EpisodeTracker, VecEnv};
+use crate::rollout::{gae, RewardScaler};
+use crate::{space_desc, LearnerError, Trained};
+
+/// PPO hyperparameters. Defaults: CleanRL / SB3 MuJoCo settings (lr 3e-4 annealed, 2048
+/// transitions per rollout, 10 epochs of 32 minibatches, γ 0.99, λ 0.95, clip 0.2, 64-64
+/// tanh, max grad norm 0.5), with 16 envs × 128 steps per rollout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Env copies per session. Default 16.
+    pub num_envs: u32,
+    /// Steps per env per rollout (rollout = num_envs × num_steps transitions). Default 128.
+    pub num_steps: u32,
+    /// Adam learning rate. Default 3e-4.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0 over training. Default true.
+    pub anneal_lr: bool,
+    /// Discount γ. Default 0.99.
+    pub gamma: f64,
+    /// GAE λ. Default 0.95.
+    pub gae_lambda: f64,
+    /// Minibatches per epoch. Default 32.
+    pub num_minibatches: u32,
+    /// Epochs over each rollout. Default 10.
+    pub update_epochs: u32,
+    /// Normalise advantages per minibatch. Default true.
+    pub norm_adv: bool,
+    /// Surrogate clipping ε. Default 0.2.
+    pub clip_coef: f64,
+    /// Clip the value loss around the old values (CleanRL: true, SB3: false). Default false.
+    pub clip_vloss: bool,
+    /// Entropy bonus coefficient. Default 0.0.
+    pub ent_coef: f64,
+    /// Value loss coefficient. Default 0.5.
+    pub vf_coef: f64,
+    /// Global gradient-norm clip. Default 0.5.
+    pub max_grad_norm: f64,
+    /// Stop the epochs of an update once the approximate KL exceeds this. Default none.
+    pub target_kl: Option<f64>,
+    /// Actor hidden widths. Default [64, 64].
+    pub actor_hidden: Vec<usize>,
+    /// Critic hidden widths. Default [64, 64].
+    pub critic_hidden: Vec<usize>,
+    /// Hidden nonlinearity. Default tanh.
+    pub activation: Activation,
+    /// Orthogonal init (gain √2 hidden, 0.01 policy output, 1 value output). Default true.
+    pub orthogonal_init: bool,
+    /// Initial log-std of the Gaussian. Default 0.0.
+    pub log_std_init: f64,
+    /// Normalise observations with running statistics. Default true.
+    pub norm_obs: bool,
+    /// Clip normalised observations to ±this. Default 10.
+    pub clip_obs: f64,
+    /// Scale rewards by the running std of the discounted return. Default true.
+    pub norm_reward: bool,
+    /// Clip scaled rewards to ±this. Default 10.
+    pub clip_reward: f64,
+    /// Adam ε. Default 1e-5.
+    pub adam_eps: f64,
+    /// Evaluation episodes at the end. Default 10.
+    pub eval_episodes: u32,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 16,
+            num_steps: 128,
+            learning_rate: 3e-4,
+            anneal_lr: true,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            num_minibatches: 32,
+            update_epochs: 10,
+            norm_adv: true,
+            clip_coef: 0.2,
+            clip_vloss: false,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            target_kl: None,
+            actor_hidden: vec![64, 64],
+            critic_hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            orthogonal_init: true,
+            log_std_init: 0.0,
+            norm_obs: true,
+            clip_obs: 10.0,
+            norm_reward: true,
+            clip_reward: 10.0,
+            adam_eps: 1e-5,
+            eval_episodes: 10,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Transitions per rollout.
+    pub fn batch_size(&self) -> usize {
+        (self.num_envs * self.num_steps) as usize
+    }
+
+    /// Transitions per minibatch.
+    pub fn minibatch_size(&self) -> usize {
+        self.batch_size() / self.num_minibatches as usize
+    }
+}
+
+impl Validate for PpoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check(self.num_envs >= 1, "num_envs", || {
+            "must be at least 1".into()
+        })?;
+        check(self.num_steps >= 1, "num_steps", || {
+            "must be at least 1".into()
+        })?;
+        check(
+            self.learning_rate > 0.0 && self.learning_rate.is_finite(),
+            "learning_rate",
+            || format!("{} is not a positive number", self.learning_rate),
+        )?;
+        check((0.0..=1.0).contains(&self.gamma), "gamma", || {
+            format!("{} is not in [0, 1]", self.gamma)
+        })?;
+        check((0.0..=1.0).contains(&self.gae_lambda), "gae_lambda", || {
+            format!("{} is not in [0, 1]", self.gae_lambda)
+        })?;
+        check(self.num_minibatches >= 1, "num_minibatches", || {
+            "must be at least 1".into()
+        })?;
+        check(
+            self.batch_size() % self.num_minibatches as usize == 0,
+            "num_minibatches",
+            || {
+                format!(
+                    "{} does not divide the rollout of num_envs × num_steps = {} transitions",
+                    self.num_minibatches,
+                    self.batch_size()
+                )
+            },
+        )?;
+        check(self.update_epochs >= 1, "update_epochs", || {
+            "must be at least 1".into()
+        })?;
+        check(self.clip_coef > 0.0, "clip_coef", || {
+            "must be positive".into()
+        })?;
+        check(self.ent_coef >= 0.0, "ent_coef", || {
+            "must be non-negative".into()
+        })?;
+        check(self.vf_coef >= 0.0, "vf_coef", || {
+            "must be non-negative".into()
+        })?;
+        check(self.max_grad_norm > 0.0, "max_grad_norm", || {
+            "must be positive".into()
+        })?;
+        check(self.target_kl.is_none_or(|k| k > 0.0), "target_kl", || {
+            "must be positive".into()
+        })?;
+        check(
+            !self.actor_hidden.is_empty() && self.actor_hidden.iter().all(|&h| h > 0),
+            "actor_hidden",
+            || "must be a non-empty list of positive widths".into(),
+        )?;
+        check(
+            !self.critic_hidden.is_empty() && self.critic_hidden.iter().all(|&h| h > 0),
+            "critic_hidden",
+            || "must be a non-empty list of positive widths".into(),
+        )?;
+        check(self.clip_obs > 0.0, "clip_obs", || {
+            "must be positive".into()
+        })?;
+        check(self.clip_reward > 0.0, "clip_reward", || {
+            "must be positive".into()
+        })?;
+        check(self.eval_episodes >= 1, "eval_episodes", || {
+            "must be at least 1".into()
+        })
+    }
+}
+
+/// Trains a PPO agent on `env` (Box action space) for `total_steps` transitions. The returned
+/// checkpoint holds `actor.` and `critic.` and the observation normaliser statistics.
+pub fn train(
+    env: &mut dyn VecEnv,
+    cfg: &PpoConfig,
+    total_steps: u64,
+    seed: u64,
+    observer: &mut dyn Observer,
+) -> Result<Trained, LearnerError> {
+    let start = Instant::now();
+    // 1. Seeding.
+    let mut rng = StdRng::seed_from_u64(seed);
+    let device = Device::Cpu;
+
+    // 2. Envs and spaces.
+    let spec = env.spec().clone();
+    let (act_dim, low, high) = match &spec.action_space {
+        Space::Box { shape, low, high } => {
+            (shape.iter().product::<usize>(), low.clone(), high.clone())
+        }
+        Space::Discrete { .. } => {
+            return Err(LearnerError::Unsupported(
+                "this PPO needs a Box action space".into(),
+            ))
+        }
+    };
+    let n = spec.num_envs;
+    let obs_dim = spec.obs_dim();
+    let steps = cfg.num_steps as usize;
+    let batch_size = n * steps;
+    let minibatch = batch_size / cfg.num_minibatches as usize;
+    let num_updates = (total_steps as usize).div_ceil(batch_size).max(1);
+
+    // 3. Agent: actor (Gaussian, state-independent log-std) and critic, one optimiser.
+    let sidecar = Sidecar {
+        format_version: FORMAT_VERSION,
+        algorithm: "ppo".into(),
+        env_id: spec.env_id.clone(),
+        observation_space: space_desc(&spec.observation_space),
+        action_space: space_desc(&spec.action_space),
+        network: NetworkDesc::Gaussian {
+            actor_hidden: cfg.actor_hidden.clone(),
+            critic_hidden: cfg.critic_hidden.clone(),
+            activation: cfg.activation,
+        },
+        obs_normalizer: None,
+        hyperparameters: serde_json::to_value(cfg).unwrap_or_default(),
+        env_steps: 0,
+        git_commit: None,
+        eval: None,
+    };
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let Networks::Gaussian { actor, critic } = build_networks(&sidecar, &vb)? else {
+        unreachable!("a Gaussian network description builds Gaussian networks")
+    };
+    if cfg.orthogonal_init {
+        let sqrt2 = std::f64::consts::SQRT_2;
+        orthogonal_mlp(&varmap, ACTOR_PREFIX, &actor.mean, sqrt2, 0.01, &mut rng)?;
+        orthogonal_mlp(&varmap, CRITIC_PREFIX, &critic, sqrt2, 1.0, &mut rng)?;
+    } else {
+        // candle's CPU RNG cannot be seeded: re-initialise from ours for reproducibility.
+        uniform_fan_in_mlp(&varmap, ACTOR_PREFIX, &actor.mean, &mut rng)?;
+        uniform_fan_in_mlp(&varmap, CRITIC_PREFIX, &critic, &mut rng)?;
+    }
+    {
+        let data = varmap.data().lock().expect("VarMap lock poisoned");
+        let log_std = &data[&format!("{ACTOR_PREFIX}.log_std")];
+        log_std.set(&log_std.ones_like()?.affine(cfg.log_std_init, 0.0)?)?;
+    }
+    let vars = varmap.all_vars();
+    let mut opt = candle_nn::AdamW::new(
+        vars.clone(),
+        candle_nn::ParamsAdamW {
+            lr: cfg.learning_rate,
+            eps: cfg.adam_eps,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut obs_norm = cfg
+        .norm_obs
+        .then(|| RunningNormalizer::new(obs_dim, cfg.clip_obs));
+    let mut reward_scaler = cfg
+        .norm_reward
+        .then(|| RewardScaler::new(n, cfg.gamma, cfg.clip_reward));
+
+    // 4. Storage for one rollout, [t][env] row-major, reused across updates.
+    let mut b_obs = vec![0.0f32; batch_size * obs_dim];
+    let mut b_actions = vec![0.0f32; batch_size * act_dim];
+    let mut b_logp = vec![0.0f32; batch_size];
+    let mut b_rewards = vec![0.0f32; batch_size];
+    let mut b_values = vec![0.0f32; batch_size];
+    let mut b_terminated = vec![false; batch_size];
+    let mut b_truncated = vec![false; batch_size];
+    let mut b_final_values = vec![0.0f32; batch_size];
+    let mut tracker = EpisodeTracker::new(n);
+
+    // 5. First observation, normalised (the statistics see every raw observation once).
+    let mut raw = env.reset(Some(seed))?;
+    let mut next_obs = normalize(&mut obs_norm, &raw, true);
+    let mut global_step: u64 = 0;
+    let mut indices: Vec<usize> = (0..batch_size).collect();
+
+    for update in 1..=num_updates {
+        if observer.should_stop() {
+            break;
+        }
+        // 6. Learning-rate annealing.
+        let frac = 1.0 - (update - 1) as f64 / num_updates as f64;
+        let lr = if cfg.anneal_lr {
+            frac * cfg.learning_rate
+        } else {
+            cfg.learning_rate
+        };
+        opt.set_learning_rate(lr);
+
+        // 7. Rollout with frozen copies of the networks.
+        let pi = actor.snapshot()?;
+        let vf = critic.snapshot()?;
+        let rollout_start = Instant::now();
+        for t in 0..steps {
+            let row = t * n;
+            b_obs[row * obs_dim..(row + n) * obs_dim].copy_from_slice(&next_obs);
+            let values = vf.forward(&next_obs);
+            let (actions, logp) = pi.sample(&next_obs, &mut rng);
+            b_values[row..row + n].copy_from_slice(&values);
+            b_logp[row..row + n].copy_from_slice(&logp);
+            b_actions[row * act_dim..(row + n) * act_dim].copy_from_slice(&actions);
+            // The env gets actions clipped to the box; the buffer keeps the sampled ones.
+            let clipped: Vec<f32> = actions
+                .iter()
+                .enumerate()
+                .map(|(k, a)| a.clamp(low[k % act_dim], high[k % act_dim]))
+                .collect();
+            let batch = env.step(Actions::Continuous(clipped))?;
+            tracker.record(&batch);
+            global_step += n as u64;
+
+            // Rewards: scaled by the running return std (clean env rewards go to the tracker).
+            let ends: Vec<bool> = (0..n).map(|i| batch.done(i)).collect();
+            let rewards = match reward_scaler.as_mut() {
+                Some(s) => s.scale(&batch.reward, &ends),
+                None => batch.reward.iter().map(|&r| r as f32).collect(),
+            };
+            b_rewards[row..row + n].copy_from_slice(&rewards);
+            b_terminated[row..row + n].copy_from_slice(&batch.terminated);
+            b_truncated[row..row + n].copy_from_slice(&batch.truncated);
+            // Truncation is not termination: value the true final observation (normalised
+            // with the current statistics, not added to them) to bootstrap from it.
+            for i in 0..n {
+                b_final_values[row + i] = 0.0;
+                if batch.truncated[i] && !batch.terminated[i] {
+                    let fin = normalize(&mut obs_norm, batch.next_obs(i, obs_dim), false);
+                    b_final_values[row + i] = vf.forward(&fin)[0];
+                }
+            }
+            raw = batch.obs;
+            // Easy to miss: the next step acts on the new (already reset) observations.
+            next_obs = normalize(&mut obs_norm, &raw, true);
+        }
+        let rollout_s = rollout_start.elapsed().as_secs_f64();
+
+        // 8. GAE on the rollout, bootstrapping from V(next_obs) after the last step.
+        let last_values = vf.forward(&next_obs);
+        let (advantages, returns) = gae(
+            &b_rewards,
+            &b_values,
+            &b_terminated,
+            &b_truncated,
+            &b_final_values,
+            &last_values,
+            cfg.gamma as f32,
+            cfg.gae_lambda as f32,
+            n,
+        );
+
+        // 9. Optimise: epochs of shuffled minibatches.
+        let update_start = Instant::now();
+        let mut stats = LossStats::default();
+        let mut mb_obs = Vec::with_capacity(minibatch * obs_dim);
+        let mut mb_act = Vec::with_capacity(minibatch * act_dim);
+        let (mut mb_logp, mut mb_adv, mut mb_ret, mut mb_val) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        'epochs: for _epoch in 0..cfg.update_epochs {
+            indices.shuffle(&mut rng);
+            for chunk in indices.chunks(minibatch) {
+                mb_obs.clear();
+                mb_act.clear();
+                mb_logp.clear();
+                mb_adv.clear();
+                mb_ret.clear();
+                mb_val.clear();
+                for &k in chunk {
+                    mb_obs.extend_from_slice(&b_obs[k * obs_dim..(k + 1) * obs_dim]);
+                    mb_act.extend_from_slice(&b_actions[k * act_dim..(k + 1) * act_dim]);
+                    mb_logp.push(b_logp[k]);
+                    mb_adv.push(advantages[k]);
+                    mb_ret.push(returns[k]);
+                    mb_val.push(b_values[k]);
+                }
+                if cfg.norm_adv && mb_adv.len() > 1 {
+                    // Per-minibatch advantage normalisation (unbiased std, as torch's .std()).
+                    let m = mb_adv.iter().sum::<f32>() / mb_adv.len() as f32;
+                    let var = mb_adv.iter().map(|a| (a - m) * (a - m)).sum::<f32>()
+                        / (mb_adv.len() - 1) as f32;
+                    let s = var.sqrt() + 1e-8;
+                    for a in &mut mb_adv {
+                        *a = (*a - m) / s;
+                    }
+                }
+                let b = chunk.len();
+                let obs_t = Tensor::from_slice(&mb_obs, (b, obs_dim), &device)?;
+                let act_t = Tensor::from_slice(&mb_act, (b, act_dim), &device)?;
+                let old_logp = Tensor::from_slice(&mb_logp, b, &device)?;
+                let adv_t = Tensor::from_slice(&mb_adv, b, &device)?;
+                let ret_t = Tensor::from_slice(&mb_ret, b, &device)?;
+
+                // Clipped surrogate.
+                let new_logp = actor.log_prob(&obs_t, &act_t)?;
+                let log_ratio = (&new_logp - &old_logp)?;
+                let ratio = log_ratio.exp()?;
+                let pg1 = (adv_t.neg()? * &ratio)?;
+                let clipped =
+                    ratio.clamp(1.0 - cfg.clip_coef as f32, 1.0 + cfg.clip_coef as f32)?;
+                let pg2 = (adv_t.neg()? * clipped)?;
+                let pg_loss = pg1.maximum(&pg2)?.mean_all()?;
+
+                // Value loss (optionally clipped around the rollout's values).
+                let new_v = critic.forward(&obs_t)?.squeeze(1)?;
+                let v_loss = if cfg.clip_vloss {
+                    let old_v = Tensor::from_slice(&mb_val, b, &device)?;
+                    let unclipped = (&new_v - &ret_t)?.sqr()?;
+                    let v_clipped = (&old_v
+                        + (&new_v - &old_v)?
+                            .clamp(-cfg.clip_coef as f32, cfg.clip_coef as f32)?)?;
+                    let clipped = (v_clipped - &ret_t)?.sqr()?;
+                    (unclipped.maximum(&clipped)?.mean_all()? * 0.5)?
+                } else {
+                    ((&new_v - &ret_t)?.sqr()?.mean_all()? * 0.5)?
+                };
+                let entropy = actor.entropy()?;
+                let loss = ((&pg_loss - (&entropy * cfg.ent_coef)?)? + (&v_loss * cfg.vf_coef)?)?;
+
+                let mut grads = loss.backward()?;
+                let grad_norm = clip_grad_norm(&mut grads, &vars, cfg.max_grad_norm)?;
+                opt.step(&grads)?;
+
+                // Diagnostics: approx KL (k3 estimator), clip fraction.
+                let approx_kl = ((&ratio - 1.0)? - &log_ratio)?
+                    .mean_all()?
+                    .to_scalar::<f32>()? as f64;
+                let clipfrac = ratio
+                    .affine(1.0, -1.0)?
+                    .abs()?
+                    .gt(cfg.clip_coef)?
+                    .to_dtype(DType::F32)?
+                    .mean_all()?
+                    .to_scalar::<f32>()? as f64;
+                stats.add(
+                    pg_loss.to_scalar::<f32>()? as f64,
+                    v_loss.to_scalar::<f32>()? as f64,
+                    entropy.to_scalar::<f32>()? as f64,
+                    approx_kl,
+                    clipfrac,
+                    grad_norm,
+                );
+                if let Some(kl) = cfg.target_kl {
+                    if approx_kl > kl {
+                        break 'epochs;
+                    }
+                }
+            }
+        }
+        if !stats.value_loss.is_finite() || !stats.policy_loss.is_finite() {
+            return Err(LearnerError::Diverged(format!(
+                "non-finite loss at update {update} (policy {}, value {})",
+                stats.policy_loss, stats.value_loss
+            )));
+        }
+        let update_s = update_start.elapsed().as_secs_f64();
+
+        // 10. Log with CleanRL's names.
+        let explained_var = explained_variance(&b_values, &returns);
+        let wall = start.elapsed().as_secs_f64();
+        let k = stats.count.max(1) as f64;
+        observer.on_update(&UpdateMetrics {
+            env_steps: global_step,
+            wall_s: wall,
+            values: vec![
+                (
+                    "charts/episodic_return",
+                    tracker.recent_mean(20).unwrap_or(f64::NAN),
+                ),
+                ("charts/episodes", tracker.finished.len() as f64),
+                ("charts/learning_rate", lr),
+                ("charts/SPS", global_step as f64 / wall.max(1e-9)),
+                ("losses/value_loss", stats.value_loss / k),
+                ("losses/policy_loss", stats.policy_loss / k),
+                ("losses/entropy", stats.entropy / k),
+                ("losses/approx_kl", stats.approx_kl / k),
+                ("losses/clipfrac", stats.clipfrac / k),
+                ("losses/grad_norm", stats.grad_norm / k),
+                ("losses/explained_variance", explained_var),
+                ("perf/rollout_s", rollout_s),
+                ("perf/update_s", update_s),
+            ],
+        });
+    }
+
+    let mut sidecar = sidecar;
+    sidecar.obs_normalizer = obs_norm;
+    sidecar.env_steps = global_step;
+    Ok(Trained {
+        checkpoint: Checkpoint {
+            sidecar,
+            varmap,
+            networks: Networks::Gaussian { actor, critic },
+        },
+        env_steps: global_step,
+        wall_s: start.elapsed().as_secs_f64(),
+        episodes: tracker.finished,
+    })
+}
+
+/// Normalises a batch of raw observations (updating the statistics first when `update`).
+fn normalize(norm: &mut Option<RunningNormalizer>, raw: &[f32], update: bool) -> Vec<f32> {
+    match norm {
+        Some(n) => {
+            if update {
+                n.update(raw);
+            }
+            n.normalize(raw)
+        }
+        None => raw.to_vec(),
+    }
+}
+
+/// 1 − Var(returns − values) / Var(returns): how much of the return the critic explains.
+fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let var = |xs: &mut dyn Iterator<Item = f64>, n: f64| {
+        let v: Vec<f64> = xs.collect();
+        let m = v.iter().sum::<f64>() / n;
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n
+    };
+    let n = values.len() as f64;
+    let var_y = var(&mut returns.iter().map(|&r| r as f64), n);
+    if var_y == 0.0 {
+        return f64::NAN;
+    }
+    let var_res = var(
+        &mut returns.iter().zip(values).map(|(&r, &v)| (r - v) as f64),
+        n,
+    );
+    1.0 - var_res / var_y
+}
+
+#[derive(Default)]
+struct LossStats {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clipfrac: f64,
+    grad_norm: f64,
+    count: usize,
+}
+
+impl LossStats {
+    fn add(&mut self, pg: f64, v: f64, ent: f64, kl: f64, clipfrac: f64, grad_norm: f64) {
+        self.policy_loss += pg;
+        self.value_loss += v;
+        self.entropy += ent;
+        self.approx_kl += kl;
+        self.clipfrac += clipfrac;
+        self.grad_norm += grad_norm;
+        self.count += 1;
+    }
+}
