@@ -1,7 +1,8 @@
 """A minimal synchronous client of `rewire.v1.Env/Session` (one request, one response).
 
-Used by the tests and by `rewire_envserver.bench --remote`. Errors surface as `grpc.RpcError`
-(`.code()`, `.details()`).
+Used by the tests, by `rewire_envserver.bench --remote` and by the gymnasium adapters in
+`rewire_envserver.remote`. Errors surface as `grpc.RpcError` (`.code()`, `.details()`); the
+adapters turn them into `RemoteEnvError`.
 """
 
 from __future__ import annotations
@@ -75,6 +76,12 @@ class Session:
         result = self.call(pb.EnvRequest(reset=reset)).reset
         return tensor_to_array(result.obs)
 
+    def step(self, actions: Any, discrete: bool):
+        """Steps with `num_envs` discrete actions or a `[num_envs, *action_shape]` float array."""
+        if discrete:
+            return self.step_discrete(np.asarray(actions, dtype=np.int64).ravel().tolist())
+        return self.step_continuous(actions)
+
     def step_discrete(self, actions: Sequence[int]):
         req = pb.EnvRequest(step=pb.Step(discrete=pb.DiscreteActions(values=list(actions))))
         return self.call(req).step
@@ -123,3 +130,20 @@ class Session:
 
 def tensor_to_array(t) -> np.ndarray:
     return np.array(t.data, dtype=np.float32).reshape(tuple(t.shape))
+
+
+def step_arrays(result) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+    """A `StepResult` as numpy: (obs [num_envs, *obs_shape] float32, reward float64,
+    terminated bool, truncated bool, {env_index: final_obs (obs_shape, float32)})."""
+    obs = tensor_to_array(result.obs)
+    final = {
+        f.env_index: np.array(f.obs, dtype=np.float32).reshape(obs.shape[1:])
+        for f in result.final_obs
+    }
+    return (
+        obs,
+        np.array(result.reward, dtype=np.float64),
+        np.array(result.terminated, dtype=np.bool_),
+        np.array(result.truncated, dtype=np.bool_),
+        final,
+    )
