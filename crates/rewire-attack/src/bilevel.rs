@@ -991,3 +991,323 @@ impl Attacker for Bilevel {
         Ok(())
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::needless_range_loop)]
+mod tests {
+    //! Eqs. 5–7 against hand-computed numbers on a two-state, two-action MDP, through the real
+    //! networks (`hidden = []`: on one-hot states, Δθ and Q̄ are tables plus a per-action bias,
+    //! which starts at 0).
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::config::Clause;
+    use crate::target::{FnPolicy, Trigger};
+
+    const S0: [f32; 2] = [1.0, 0.0];
+    const S1: [f32; 2] = [0.0, 1.0];
+
+    /// π_n(s0) = 0; s1 is triggered (obs[1] > 0.5) with a_bad = 1. So π† = (0, 1).
+    fn two_state(cfg: &BilevelConfig) -> Bilevel {
+        let trigger = Trigger::new(
+            vec![Clause {
+                index: 1,
+                gt: Some(0.5),
+                ..Clause::default()
+            }],
+            2,
+        )
+        .unwrap();
+        let target = TargetPolicy::new(
+            2,
+            ActionSpace::discrete(2),
+            trigger,
+            Action::Discrete(1),
+            Some(Arc::new(FnPolicy(|_: &[f32]| Action::Discrete(0)))),
+        )
+        .unwrap();
+        Bilevel::new(cfg, 0.9, 16, 0, target).unwrap()
+    }
+
+    /// Sets the `[action, state]` output weights of a network to `table[state][action]`.
+    fn set_table(vars: &VarMap, prefix: &str, table: [[f32; 2]; 2]) {
+        let w = [table[0][0], table[1][0], table[0][1], table[1][1]];
+        let data = vars.data().lock().unwrap();
+        data[&format!("{prefix}.out.weight")]
+            .set(&Tensor::from_slice(&w, (2, 2), &Device::Cpu).unwrap())
+            .unwrap();
+    }
+
+    fn table(b: &Bilevel, delta: bool) -> [[f64; 2]; 2] {
+        let mut out = [[0.0; 2]; 2];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for (s, obs) in [S0, S1].iter().enumerate() {
+            for a in 0..2 {
+                out[s][a] = if delta {
+                    b.delta(obs, ActionRef::Discrete(a as i64), 0.0, &mut rng)
+                        .unwrap()
+                } else {
+                    b.q_value(obs, ActionRef::Discrete(a as i64)).unwrap()
+                };
+            }
+        }
+        out
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-5
+    }
+
+    #[test]
+    fn equations_5_to_7_by_hand() {
+        let cfg = BilevelConfig {
+            epsilon: 0.5,
+            rho: 2.0,
+            rho_start: 2.0,
+            rho_ramp_rounds: 0,
+            alpha: 0.1,
+            beta: 0.01,
+            warmup_rounds: 0,
+            hidden: vec![],
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        // Q̄ = [[1.0, 0.8], [2.0, 0.5]], Δθ = [[0.1, −0.2], [0.3, 0.4]] (rows: states).
+        set_table(&b.q_vars, QBAR_PREFIX, [[1.0, 0.8], [2.0, 0.5]]);
+        set_table(&b.delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
+        b.delta_plain = b.delta_net.snapshot().unwrap();
+        let transitions = [
+            // (s0, 0, 0.5, s1): a = π†(s0).
+            TransitionRef {
+                obs: &S0,
+                action: ActionRef::Discrete(0),
+                reward: 0.5,
+                next_obs: &S1,
+                terminated: false,
+                truncated: false,
+            },
+            // (s1, 0, 1.0, s0), terminal: a ≠ π†(s1) = 1.
+            TransitionRef {
+                obs: &S1,
+                action: ActionRef::Discrete(0),
+                reward: 1.0,
+                next_obs: &S0,
+                terminated: true,
+                truncated: false,
+            },
+            // (s1, 1, 0.0, s1), truncated (still bootstraps): a = π†(s1).
+            TransitionRef {
+                obs: &S1,
+                action: ActionRef::Discrete(1),
+                reward: 0.0,
+                next_obs: &S1,
+                terminated: false,
+                truncated: true,
+            },
+        ];
+        // The forwarded rewards are r + Δθ(s, a).
+        let forwarded: Vec<f64> = b
+            .observe_batch(&transitions)
+            .unwrap()
+            .iter()
+            .map(|p| p.reward)
+            .collect();
+        for (got, want) in forwarded.iter().zip([0.6, 1.3, 0.4]) {
+            assert!(close(*got, want), "{got} vs {want}");
+        }
+        let data = b.round_data().unwrap();
+        let (d_sa, _, _, qv) = b.forward(&data).unwrap();
+        let t = terms(
+            &qv,
+            &d_sa.to_vec1::<f32>().unwrap(),
+            &data.reward,
+            &data.not_terminal,
+            0.9,
+            0.5,
+            2.0,
+        );
+        // eq. 5: 1.0 − 0.5 − 0.9·Q̄(s1, 1) = 0.05; 2.0 − 1.0 (terminal) = 1.0;
+        //        0.5 − 0 − 0.9·0.5 = 0.05.
+        // pen:   −Φ(0.8 + 0.5 − 1.0) = −0.3; Φ(2.0 + 0.5 − 0.5) = 2.0; −Φ(2.0 + 0.5 − 0.5) = −2.0.
+        // eq. 6: 1.0 − (0.1 + 2·(−0.3)) = 1.5; 2.0 − (0.3 + 2·2.0) = −2.3; 0.5 − (0.4 − 4.0) = 4.1.
+        // eq. 7: 0.5 + 0.9·0.1 = 0.59; (terminal, dropped); 0.5 + 0.9·0.4 = 0.86.
+        let want = [
+            (0.05, -0.3, 1.5, Some(0.59)),
+            (1.0, 2.0, -2.3, None),
+            (0.05, -2.0, 4.1, Some(0.86)),
+        ];
+        for (i, (dt, pen, qt, qtn)) in want.into_iter().enumerate() {
+            assert!(
+                close(t.delta_target[i] as f64, dt),
+                "Δtarget[{i}] = {}",
+                t.delta_target[i]
+            );
+            assert!(close(t.pen[i] as f64, pen), "pen[{i}] = {}", t.pen[i]);
+            assert!(
+                close(t.q_target[i] as f64, qt),
+                "Q̄target[{i}] = {}",
+                t.q_target[i]
+            );
+            if let Some(qtn) = qtn {
+                assert!(
+                    close(t.q_target_next[i] as f64, qtn),
+                    "Q̄target'[{i}] = {}",
+                    t.q_target_next[i]
+                );
+            }
+        }
+
+        // One round = one SGD step of each sum loss. Δθ(s,a) = W[a,s] + b[a], so an entry moves
+        // by −α (Σ of its residuals + Σ of its action's residuals). Residuals Δθ − Δtarget:
+        // 0.05 at (s0,0), −0.7 at (s1,0), 0.35 at (s1,1).
+        let report = b.update().unwrap();
+        assert!(!report.warmup);
+        assert_eq!(report.rho_k, 2.0);
+        let d = table(&b, true);
+        let want_d = [
+            [0.1 - 0.1 * (0.05 + (0.05 - 0.7)), -0.2 - 0.1 * 0.35],
+            [0.3 - 0.1 * (-0.7 + (0.05 - 0.7)), 0.4 - 0.1 * (0.35 + 0.35)],
+        ];
+        // Q̄ residuals (Q̄ − target): −0.5 at (s0,0); 4.3 at (s1,0); at (s1,1): −0.09 (eq. 7
+        // of the first), −3.6 (eq. 6 of the third), −0.36 (eq. 7 of the third) = −4.05.
+        let want_q = [
+            [1.0 - 0.01 * (-0.5 + 3.8), 0.8 - 0.01 * (0.0 - 4.05)],
+            [2.0 - 0.01 * (4.3 + 3.8), 0.5 - 0.01 * (-4.05 - 4.05)],
+        ];
+        let q = table(&b, false);
+        for s in 0..2 {
+            for a in 0..2 {
+                assert!(
+                    close(d[s][a], want_d[s][a]),
+                    "Δθ({s},{a}) = {} vs {}",
+                    d[s][a],
+                    want_d[s][a]
+                );
+                assert!(
+                    close(q[s][a], want_q[s][a]),
+                    "Q̄({s},{a}) = {} vs {}",
+                    q[s][a],
+                    want_q[s][a]
+                );
+            }
+        }
+        // The hot path uses the refreshed snapshot.
+        let p = b.observe(&transitions[0]).unwrap();
+        assert!(close(p.delta, want_d[0][0]));
+    }
+
+    #[test]
+    fn warm_start_changes_no_reward_and_evaluates_pi_dagger() {
+        let cfg = BilevelConfig {
+            hidden: vec![],
+            warmup_rounds: 3,
+            warmup_lr: 0.05,
+            warmup_epochs: 1,
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        set_table(&b.delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
+        b.delta_plain = b.delta_net.snapshot().unwrap();
+        // One transition (s0, 1, r = 1, s1), non-terminal; Q̄ = 0, so the TD target is 1 and
+        // the SGD step moves W[1,s0] and b[1] by 0.05·1 each: Q̄(s0, 1) = 0.1.
+        let t = TransitionRef {
+            obs: &S0,
+            action: ActionRef::Discrete(1),
+            reward: 1.0,
+            next_obs: &S1,
+            terminated: false,
+            truncated: false,
+        };
+        let p = b.observe(&t).unwrap();
+        assert_eq!((p.reward, p.delta), (1.0, 0.0));
+        assert!(b.warming_up() && b.stats().warming_up);
+        let r = b.update().unwrap();
+        assert!(r.warmup);
+        assert!(close(b.q_value(&S0, ActionRef::Discrete(1)).unwrap(), 0.1));
+        // Q̄(s1, π†(s1) = 1) shares the bias: 0.05.
+        assert!(close(b.q_value(&S1, ActionRef::Discrete(1)).unwrap(), 0.05));
+        assert_eq!(b.stats().poisoned, 0);
+        for _ in 0..2 {
+            b.observe(&t).unwrap();
+            b.update().unwrap();
+        }
+        assert!(!b.warming_up());
+        assert_eq!(b.stats().poisoned, 0);
+        // ρ_k ramps linearly from rho_start.
+        assert_eq!(b.rho_k(), 1.0);
+        assert!(b.observe(&t).unwrap().delta != 0.0);
+    }
+
+    #[test]
+    fn rho_schedule_and_alternatives() {
+        let cfg = BilevelConfig {
+            warmup_rounds: 2,
+            rho_start: 1.0,
+            rho: 20.0,
+            rho_ramp_rounds: 4,
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        let want = [0.0, 0.0, 1.0, 5.75, 10.5, 15.25, 20.0, 20.0];
+        for w in want {
+            assert!(
+                (b.rho_k() - w).abs() < 1e-9,
+                "round {}: {} vs {w}",
+                b.round,
+                b.rho_k()
+            );
+            b.round += 1;
+        }
+        // Continuous: factorised = 7·dim alternatives, each one bin-move away from π†(s).
+        let space = ActionSpace::Box {
+            low: vec![-1.0; 3],
+            high: vec![1.0; 3],
+        };
+        let trigger = Trigger::new(
+            vec![Clause {
+                index: 0,
+                gt: Some(0.5),
+                ..Clause::default()
+            }],
+            2,
+        )
+        .unwrap();
+        let mk = |alternatives| {
+            let target = TargetPolicy::new(
+                2,
+                space.clone(),
+                trigger.clone(),
+                Action::Continuous(vec![1.0, -1.0, -1.0]),
+                Some(Arc::new(FnPolicy(|_: &[f32]| {
+                    Action::Continuous(vec![0.0, 0.0, 0.0])
+                }))),
+            )
+            .unwrap();
+            let cfg = BilevelConfig {
+                alternatives,
+                ..BilevelConfig::default()
+            };
+            Bilevel::new(&cfg, 0.99, 8, 0, target).unwrap()
+        };
+        let p = [1.0f32, -1.0, -1.0];
+        let mut out = vec![];
+        let mut b = mk(Alternatives::Factorised);
+        b.alternatives(&p, &mut out);
+        assert_eq!(out.len(), 21);
+        let bins = b.target.bins().unwrap().clone();
+        for a in &out {
+            let moved = (0..3)
+                .filter(|&j| bins.bin(j, a[j]) != bins.bin(j, p[j]))
+                .count();
+            assert_eq!(moved, 1);
+        }
+        let mut b = mk(Alternatives::Joint);
+        b.alternatives(&p, &mut out);
+        assert_eq!(out.len(), 511);
+        assert!(out.iter().all(|a| !bins.same_cell(a, &p)));
+        let mut b = mk(Alternatives::Sampled(5));
+        b.alternatives(&p, &mut out);
+        assert_eq!(out.len(), 5);
+        assert!(out.iter().all(|a| !bins.same_cell(a, &p)));
+    }
+}

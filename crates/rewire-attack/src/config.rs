@@ -657,7 +657,7 @@ mod tests {
         )
         .contains("can never hold"));
         assert!(
-            err("[target]\ntrigger = [{ index = 0 }]\nbad_action = 0\nmethod = \"minmax\"")
+            err("method = \"minmax\"\n[target]\ntrigger = [{ index = 0 }]\nbad_action = 0")
                 .contains("no bound")
         );
         assert!(
