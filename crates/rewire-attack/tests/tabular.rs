@@ -166,3 +166,25 @@ fn bilevel_reaches_near_minimum_norm_poisoning() {
         assert!(o.ratio <= 1.3, "mdp {seed}: ΣΔ² ratio {}", o.ratio);
     }
 }
+
+/// DESIGN §3's claim that the warm start matters: from a cold start (Q̄ = 0, no warm-up) the
+/// same schedule poisons more. Ignored by default (it doubles the runtime); run with
+/// `cargo test --release -p rewire-attack --test tabular -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn cold_start_poisons_more_than_warm_start() {
+    let warm = tabular_config();
+    let cold = BilevelConfig {
+        warmup_rounds: 0,
+        ..tabular_config()
+    };
+    for seed in [1, 2, 3] {
+        let w = run(seed, &warm, 360, 1500);
+        let c = run(seed, &cold, 360, 1500);
+        eprintln!(
+            "mdp {seed}: warm ratio {:.3}, cold ratio {:.3}",
+            w.ratio, c.ratio
+        );
+        assert!(c.ratio > w.ratio);
+    }
+}
