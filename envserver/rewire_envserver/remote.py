@@ -124,6 +124,7 @@ class _Connection:
         self.endpoint = normalize_endpoint(endpoint)
         self.env_id = env_id
         self.closed = False
+        self.failed: RemoteEnvError | None = None  # the status that ended the session
         self.channel = open_channel(self.endpoint)
         self.session: Session | None = None
         try:
@@ -153,21 +154,30 @@ class _Connection:
             raise RemoteEnvError(
                 grpc.StatusCode.CANCELLED, "the env is closed", self.endpoint, self.env_id
             )
+        if self.failed is not None:
+            raise RemoteEnvError(
+                self.failed.code,
+                f"the session already ended: {self.failed.details} (make a new env)",
+                self.endpoint,
+                self.env_id,
+            )
         try:
             return method(*args, **kwargs)
         except grpc.RpcError as exc:
             code = exc.code() if callable(getattr(exc, "code", None)) else None
             details = exc.details() if callable(getattr(exc, "details", None)) else str(exc)
-            raise RemoteEnvError(
+            error = RemoteEnvError(
                 code or grpc.StatusCode.UNKNOWN, details or "", self.endpoint, self.env_id
-            ) from None
+            )
         except StopIteration:
-            raise RemoteEnvError(
+            error = RemoteEnvError(
                 grpc.StatusCode.UNKNOWN,
                 "the server ended the session without a status",
                 self.endpoint,
                 self.env_id,
-            ) from None
+            )
+        self.failed = error
+        raise error
 
     def reset(self, seed: int | None) -> np.ndarray:
         return self.call(self.session.reset, seed)

@@ -329,6 +329,9 @@ def test_action_outside_box_is_invalid_argument(remote):
     with pytest.raises(RemoteEnvError) as info:
         env.step(np.array([2.0, 0.0, 0.0], dtype=np.float32))
     assert info.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(RemoteEnvError, match="already ended") as info:
+        env.reset(seed=0)  # the session is over after an error
+    assert info.value.code == grpc.StatusCode.INVALID_ARGUMENT
 
 
 def test_bad_make_kwarg_is_invalid_argument(remote):
