@@ -1,20 +1,23 @@
 //! DQN (Mnih et al. 2015) for discrete actions, CleanRL-style: read it top to bottom.
 //!
-//! Replay buffer, a target network synced every `target_update_interval` transitions, a linear
-//! ε-greedy schedule, Huber (or MSE) TD loss, Adam (candle's AdamW with weight_decay 0), global
-//! gradient-norm clipping. Defaults follow rl-zoo's tuned CartPole-v1 DQN (train every 256
-//! transitions with 128 gradient steps, lr 2.3e-3, ε 1 → 0.04 over the first 16 %), with a
-//! 64-64 network instead of zoo's 256-256 (it learns as well and is ~5× cheaper on a CPU).
+//! Replay buffer, a target network synced every `target_update_interval` gradient steps, a
+//! linear ε-greedy schedule, Huber (or MSE) TD loss, Adam with global gradient-norm clipping
+//! (rewire_nn::optim: the same update as candle's AdamW with weight_decay 0, in one pass per
+//! parameter). Defaults follow rl-zoo's tuned CartPole-v1 DQN (train every 256 transitions with
+//! 128 gradient steps, lr 2.3e-3, ε 1 → 0.04 over the first 16 %), with a 64-64 network instead
+//! of zoo's 256-256 (~5× cheaper on a CPU), plus double Q-learning and learning-rate annealing:
+//! without them the final greedy policy was a lottery across seeds (docs/learners.md).
 
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use rewire_client::{Actions, Space};
 use rewire_nn::checkpoint::{NetworkDesc, Networks, Sidecar, FORMAT_VERSION, Q_PREFIX};
 use rewire_nn::init::uniform_fan_in_mlp;
-use rewire_nn::{grad::clip_grad_norm, Activation, Checkpoint, QPolicy};
+use rewire_nn::optim::{Adam, AdamConfig};
+use rewire_nn::{Activation, Checkpoint, QPolicy};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
@@ -46,7 +49,9 @@ pub struct DqnConfig {
     pub gamma: f64,
     /// Soft target update coefficient: 1 copies the online network. Default 1.0.
     pub tau: f64,
-    /// Sync the target network every this many transitions. Default 256.
+    /// Sync the target network every this many gradient steps. Default 128, i.e. once per
+    /// training phase (what SB3's zoo settings amount to). Measured on CartPole (6 seeds):
+    /// syncing every 32 or 64 steps propagates values faster but diverged in 3 of 5 runs.
     pub target_update_interval: u64,
     /// Minibatch size. Default 64.
     pub batch_size: usize,
@@ -87,7 +92,7 @@ impl Default for DqnConfig {
             buffer_size: 100_000,
             gamma: 0.99,
             tau: 1.0,
-            target_update_interval: 256,
+            target_update_interval: 128,
             batch_size: 64,
             start_e: 1.0,
             end_e: 0.04,
@@ -224,15 +229,15 @@ pub fn train(
     )?;
     uniform_fan_in_mlp(&varmap, Q_PREFIX, &q.net, &mut rng)?;
     sync_target(&varmap, &target_varmap, 1.0)?;
-    let vars = varmap.all_vars();
-    let mut opt = candle_nn::AdamW::new(
-        vars.clone(),
-        candle_nn::ParamsAdamW {
+    // Adam with the global gradient-norm clip fused in (rewire_nn::optim).
+    let mut opt = Adam::new(
+        varmap.all_vars(),
+        AdamConfig {
             lr: cfg.learning_rate,
-            weight_decay: 0.0,
+            max_grad_norm: Some(cfg.max_grad_norm),
             ..Default::default()
         },
-    )?;
+    );
 
     let mut rb = ReplayBuffer::new(cfg.buffer_size, obs_dim);
     let mut sample = Sample::default();
@@ -243,7 +248,6 @@ pub fn train(
     let mut obs = env.reset(Some(seed))?;
     let mut global_step: u64 = 0;
     let mut since_train: u64 = 0;
-    let mut since_target: u64 = 0;
     let mut grad_steps: u64 = 0;
     let (mut last_loss, mut last_q) = (f64::NAN, f64::NAN);
     let exploration_steps = cfg.exploration_fraction * total_steps as f64;
@@ -286,31 +290,29 @@ pub fn train(
         obs = batch.obs;
         global_step += num_envs as u64;
         since_train += num_envs as u64;
-        since_target += num_envs as u64;
 
         // 3. Learn.
         if global_step > cfg.learning_starts && since_train >= cfg.train_frequency {
             since_train = 0;
             if cfg.anneal_lr {
                 let frac = 1.0 - global_step as f64 / total_steps as f64;
-                opt.set_learning_rate(cfg.learning_rate * frac.max(0.0));
+                opt.set_lr(cfg.learning_rate * frac.max(0.0));
             }
             let mut loss_sum = 0.0;
             let mut q_sum = 0.0;
             for _ in 0..cfg.gradient_steps {
                 rb.sample_into(cfg.batch_size, &mut rng, &mut sample);
-                let (loss, q_mean) = td_step(&q, &target, &mut opt, &vars, &sample, cfg, obs_dim)?;
+                let (loss, q_mean) = td_step(&q, &target, &mut opt, &sample, cfg, obs_dim)?;
                 loss_sum += loss;
                 q_sum += q_mean;
                 grad_steps += 1;
+                if grad_steps % cfg.target_update_interval == 0 {
+                    sync_target(&varmap, &target_varmap, cfg.tau)?;
+                }
             }
             last_loss = loss_sum / cfg.gradient_steps.max(1) as f64;
             last_q = q_sum / cfg.gradient_steps.max(1) as f64;
             acting = q.snapshot()?;
-        }
-        if since_target >= cfg.target_update_interval {
-            since_target = 0;
-            sync_target(&varmap, &target_varmap, cfg.tau)?;
         }
 
         // 4. Report, once per train_frequency transitions.
@@ -367,8 +369,7 @@ pub fn train(
 fn td_step(
     q: &QPolicy,
     target: &QPolicy,
-    opt: &mut candle_nn::AdamW,
-    vars: &[candle_core::Var],
+    opt: &mut Adam,
     s: &Sample,
     cfg: &DqnConfig,
     obs_dim: usize,
@@ -401,9 +402,7 @@ fn td_step(
             ((m.sqr()? * 0.5)? + (a - &m)?)?.mean_all()?
         }
     };
-    let mut grads = loss.backward()?;
-    clip_grad_norm(&mut grads, vars, cfg.max_grad_norm)?;
-    opt.step(&grads)?;
+    opt.step(&loss.backward()?)?;
     let loss_v = loss.to_scalar::<f32>()? as f64;
     let q_mean = q_taken.mean_all()?.to_scalar::<f32>()? as f64;
     Ok((loss_v, q_mean))

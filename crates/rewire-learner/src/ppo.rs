@@ -3,7 +3,7 @@
 //! for MuJoCo is here and visible: vectorised envs, GAE, clipped surrogate, advantage
 //! normalisation, state-independent log-std, orthogonal init, running observation
 //! normalisation with clipping, reward scaling, learning-rate annealing, global gradient-norm
-//! clipping, optional clipped value loss and `target_kl` early stop. Time-limit truncations
+//! clipping (fused into Adam), optional clipped value loss and `target_kl` early stop. Time-limit truncations
 //! bootstrap from the value of the true final observation (SB3 does this, CleanRL does not).
 //!
 //! Acting uses plain-`Vec` snapshots of the networks (no tensor allocation per step); learning
@@ -12,19 +12,19 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{rngs::StdRng, seq::SliceRandom, SeedableRng};
 use rewire_client::{Actions, Space};
 use rewire_nn::checkpoint::{
     build_networks, NetworkDesc, Networks, Sidecar, ACTOR_PREFIX, CRITIC_PREFIX, FORMAT_VERSION,
 };
-use rewire_nn::grad::clip_grad_norm;
 use rewire_nn::init::{orthogonal_mlp, uniform_fan_in_mlp};
+use rewire_nn::optim::{Adam, AdamConfig};
 use rewire_nn::{Activation, Checkpoint, RunningNormalizer};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
-use crate::env::{EpisodeTracker, VecEnv};
+use crate::env::{process_cpu_seconds, EpisodeTracker, ThreadedEnv, VecEnv};
 use crate::rollout::{gae, RewardScaler};
 use crate::{space_desc, LearnerError, Trained};
 
@@ -34,8 +34,11 @@ use crate::{space_desc, LearnerError, Trained};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
-    /// Env copies per session. Default 16.
+    /// Env copies in all, split evenly over `env_sessions`. Default 16.
     pub num_envs: u32,
+    /// Env sessions stepped alternately, so the env server steps one while the learner acts on
+    /// the other's observations (each on its own thread). 1 = plain lockstep. Default 2.
+    pub env_sessions: u32,
     /// Steps per env per rollout (rollout = num_envs × num_steps transitions). Default 128.
     pub num_steps: u32,
     /// Adam learning rate. Default 3e-4.
@@ -92,6 +95,7 @@ impl Default for PpoConfig {
     fn default() -> Self {
         PpoConfig {
             num_envs: 16,
+            env_sessions: 2,
             num_steps: 128,
             learning_rate: 3e-4,
             anneal_lr: true,
@@ -206,10 +210,12 @@ impl Validate for PpoConfig {
     }
 }
 
-/// Trains a PPO agent on `env` (Box action space) for `total_steps` transitions. The returned
-/// checkpoint holds `actor.` and `critic.` and the observation normaliser statistics.
+/// Trains a PPO agent on `envs` (sessions of the same env with a Box action space, stepped
+/// alternately; their envs together are the rollout's `num_envs`) for `total_steps`
+/// transitions. The returned checkpoint holds `actor.` and `critic.` and the observation
+/// normaliser statistics.
 pub fn train(
-    env: &mut dyn VecEnv,
+    envs: Vec<Box<dyn VecEnv + Send>>,
     cfg: &PpoConfig,
     total_steps: u64,
     seed: u64,
@@ -220,8 +226,22 @@ pub fn train(
     let mut rng = StdRng::seed_from_u64(seed);
     let device = Device::Cpu;
 
-    // 2. Envs and spaces.
-    let spec = env.spec().clone();
+    // 2. Envs and spaces. Session g holds the envs offsets[g] .. offsets[g] + sizes[g] of the
+    //    rollout layout; each runs on its own thread.
+    if envs.is_empty() {
+        return Err(LearnerError::Unsupported("no env session".into()));
+    }
+    let spec = envs[0].spec().clone();
+    let sizes: Vec<usize> = envs.iter().map(|e| e.spec().num_envs).collect();
+    let offsets: Vec<usize> = sizes
+        .iter()
+        .scan(0, |acc, &k| {
+            let o = *acc;
+            *acc += k;
+            Some(o)
+        })
+        .collect();
+    let mut envs: Vec<ThreadedEnv> = envs.into_iter().map(ThreadedEnv::spawn).collect();
     let (act_dim, low, high) = match &spec.action_space {
         Space::Box { shape, low, high } => {
             (shape.iter().product::<usize>(), low.clone(), high.clone())
@@ -232,7 +252,7 @@ pub fn train(
             ))
         }
     };
-    let n = spec.num_envs;
+    let n: usize = sizes.iter().sum();
     let obs_dim = spec.obs_dim();
     let steps = cfg.num_steps as usize;
     let batch_size = n * steps;
@@ -276,16 +296,16 @@ pub fn train(
         let log_std = &data[&format!("{ACTOR_PREFIX}.log_std")];
         log_std.set(&log_std.ones_like()?.affine(cfg.log_std_init, 0.0)?)?;
     }
-    let vars = varmap.all_vars();
-    let mut opt = candle_nn::AdamW::new(
-        vars.clone(),
-        candle_nn::ParamsAdamW {
+    // Adam (ε 1e-5) with the global gradient-norm clip fused in (rewire_nn::optim).
+    let mut opt = Adam::new(
+        varmap.all_vars(),
+        AdamConfig {
             lr: cfg.learning_rate,
             eps: cfg.adam_eps,
-            weight_decay: 0.0,
+            max_grad_norm: Some(cfg.max_grad_norm),
             ..Default::default()
         },
-    )?;
+    );
     let mut obs_norm = cfg
         .norm_obs
         .then(|| RunningNormalizer::new(obs_dim, cfg.clip_obs));
@@ -304,9 +324,14 @@ pub fn train(
     let mut b_final_values = vec![0.0f32; batch_size];
     let mut tracker = EpisodeTracker::new(n);
 
-    // 5. First observation, normalised (the statistics see every raw observation once).
-    let mut raw = env.reset(Some(seed))?;
-    let mut next_obs = normalize(&mut obs_norm, &raw, true);
+    // 5. First observations (env i of the rollout seeded seed + i), normalised: the statistics
+    //    see every raw observation once.
+    let mut next_obs = vec![0.0f32; n * obs_dim];
+    for (g, env) in envs.iter_mut().enumerate() {
+        let raw = env.reset(Some(seed + offsets[g] as u64))?;
+        let o = offsets[g] * obs_dim;
+        next_obs[o..o + raw.len()].copy_from_slice(&normalize(&mut obs_norm, &raw, true));
+    }
     let mut global_step: u64 = 0;
     let mut indices: Vec<usize> = (0..batch_size).collect();
 
@@ -321,51 +346,69 @@ pub fn train(
         } else {
             cfg.learning_rate
         };
-        opt.set_learning_rate(lr);
+        opt.set_lr(lr);
 
-        // 7. Rollout with frozen copies of the networks.
+        // 7. Rollout with frozen copies of the networks. Sessions are pipelined: each one's
+        //    next step is sent as soon as its actions are known, then the other's result is
+        //    handled while the server steps it.
         let pi = actor.snapshot()?;
         let vf = critic.snapshot()?;
         let rollout_start = Instant::now();
-        for t in 0..steps {
-            let row = t * n;
-            b_obs[row * obs_dim..(row + n) * obs_dim].copy_from_slice(&next_obs);
-            let values = vf.forward(&next_obs);
-            let (actions, logp) = pi.sample(&next_obs, &mut rng);
-            b_values[row..row + n].copy_from_slice(&values);
-            b_logp[row..row + n].copy_from_slice(&logp);
-            b_actions[row * act_dim..(row + n) * act_dim].copy_from_slice(&actions);
-            // The env gets actions clipped to the box; the buffer keeps the sampled ones.
-            let clipped: Vec<f32> = actions
-                .iter()
-                .enumerate()
-                .map(|(k, a)| a.clamp(low[k % act_dim], high[k % act_dim]))
-                .collect();
-            let batch = env.step(Actions::Continuous(clipped))?;
-            tracker.record(&batch);
-            global_step += n as u64;
-
-            // Rewards: scaled by the running return std (clean env rewards go to the tracker).
-            let ends: Vec<bool> = (0..n).map(|i| batch.done(i)).collect();
-            let rewards = match reward_scaler.as_mut() {
-                Some(s) => s.scale(&batch.reward, &ends),
-                None => batch.reward.iter().map(|&r| r as f32).collect(),
+        let mut act =
+            |t: usize, g: usize, next_obs: &[f32], rng: &mut StdRng, env: &mut ThreadedEnv| {
+                let (lo, k) = (offsets[g], sizes[g]);
+                let row = t * n + lo;
+                let obs = &next_obs[lo * obs_dim..(lo + k) * obs_dim];
+                b_obs[row * obs_dim..(row + k) * obs_dim].copy_from_slice(obs);
+                let values = vf.forward(obs);
+                let (actions, logp) = pi.sample(obs, rng);
+                b_values[row..row + k].copy_from_slice(&values);
+                b_logp[row..row + k].copy_from_slice(&logp);
+                b_actions[row * act_dim..(row + k) * act_dim].copy_from_slice(&actions);
+                // The env gets actions clipped to the box; the buffer keeps the sampled ones.
+                let clipped: Vec<f32> = actions
+                    .iter()
+                    .enumerate()
+                    .map(|(j, a)| a.clamp(low[j % act_dim], high[j % act_dim]))
+                    .collect();
+                env.step_async(Actions::Continuous(clipped))
             };
-            b_rewards[row..row + n].copy_from_slice(&rewards);
-            b_terminated[row..row + n].copy_from_slice(&batch.terminated);
-            b_truncated[row..row + n].copy_from_slice(&batch.truncated);
-            // Truncation is not termination: value the true final observation (normalised
-            // with the current statistics, not added to them) to bootstrap from it.
-            for i in 0..n {
-                b_final_values[row + i] = 0.0;
-                if batch.truncated[i] && !batch.terminated[i] {
-                    let fin = normalize(&mut obs_norm, batch.next_obs(i, obs_dim), false);
-                    b_final_values[row + i] = vf.forward(&fin)[0];
+        for (g, env) in envs.iter_mut().enumerate() {
+            act(0, g, &next_obs, &mut rng, env)?;
+        }
+        for t in 0..steps {
+            for g in 0..envs.len() {
+                let batch = envs[g].step_wait()?;
+                let (lo, k) = (offsets[g], sizes[g]);
+                let row = t * n + lo;
+                tracker.record_at(lo, &batch);
+                global_step += k as u64;
+
+                // Rewards: scaled by the running return std (the tracker saw the clean ones).
+                let ends: Vec<bool> = (0..k).map(|i| batch.done(i)).collect();
+                let rewards = match reward_scaler.as_mut() {
+                    Some(s) => s.scale_at(lo, &batch.reward, &ends),
+                    None => batch.reward.iter().map(|&r| r as f32).collect(),
+                };
+                b_rewards[row..row + k].copy_from_slice(&rewards);
+                b_terminated[row..row + k].copy_from_slice(&batch.terminated);
+                b_truncated[row..row + k].copy_from_slice(&batch.truncated);
+                // Truncation is not termination: value the true final observation (normalised
+                // with the current statistics, not added to them) to bootstrap from it.
+                for i in 0..k {
+                    b_final_values[row + i] = 0.0;
+                    if batch.truncated[i] && !batch.terminated[i] {
+                        let fin = normalize(&mut obs_norm, batch.next_obs(i, obs_dim), false);
+                        b_final_values[row + i] = vf.forward(&fin)[0];
+                    }
+                }
+                // Easy to miss: the next step acts on the new (already reset) observations.
+                let obs = normalize(&mut obs_norm, &batch.obs, true);
+                next_obs[lo * obs_dim..(lo + k) * obs_dim].copy_from_slice(&obs);
+                if t + 1 < steps {
+                    act(t + 1, g, &next_obs, &mut rng, &mut envs[g])?;
                 }
             }
-            raw = batch.obs;
-            // Easy to miss: the next step acts on the new (already reset) observations.
-            next_obs = normalize(&mut obs_norm, &raw, true);
         }
         let rollout_s = rollout_start.elapsed().as_secs_f64();
 
@@ -450,9 +493,7 @@ pub fn train(
                 let entropy = actor.entropy()?;
                 let loss = ((&pg_loss - (&entropy * cfg.ent_coef)?)? + (&v_loss * cfg.vf_coef)?)?;
 
-                let mut grads = loss.backward()?;
-                let grad_norm = clip_grad_norm(&mut grads, &vars, cfg.max_grad_norm)?;
-                opt.step(&grads)?;
+                let grad_norm = opt.step(&loss.backward()?)?;
 
                 // Diagnostics: approx KL (k3 estimator), clip fraction.
                 let approx_kl = ((&ratio - 1.0)? - &log_ratio)?
@@ -511,6 +552,7 @@ pub fn train(
                 ("losses/grad_norm", stats.grad_norm / k),
                 ("losses/explained_variance", explained_var),
                 ("perf/rollout_s", rollout_s),
+                ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
                 ("perf/update_s", update_s),
             ],
         });

@@ -91,16 +91,23 @@ impl RewardScaler {
         }
     }
 
-    /// Updates with one batched step and returns the scaled rewards.
+    /// Updates with one batched step of all envs and returns the scaled rewards.
     pub fn scale(&mut self, rewards: &[f64], episode_end: &[bool]) -> Vec<f32> {
+        self.scale_at(0, rewards, episode_end)
+    }
+
+    /// Updates with one batched step of the envs `offset .. offset + rewards.len()`.
+    pub fn scale_at(&mut self, offset: usize, rewards: &[f64], episode_end: &[bool]) -> Vec<f32> {
+        let returns = &mut self.returns[offset..offset + rewards.len()];
         let mut batch = Vec::with_capacity(rewards.len());
-        for (ret, r) in self.returns.iter_mut().zip(rewards) {
+        for (ret, r) in returns.iter_mut().zip(rewards) {
             *ret = *ret * self.gamma + r;
             batch.push(*ret as f32);
         }
         self.stats.update(&batch);
         let std = (self.stats.var[0] + self.epsilon).sqrt();
-        for (ret, end) in self.returns.iter_mut().zip(episode_end) {
+        let returns = &mut self.returns[offset..offset + rewards.len()];
+        for (ret, end) in returns.iter_mut().zip(episode_end) {
             if *end {
                 *ret = 0.0;
             }

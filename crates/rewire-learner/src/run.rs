@@ -12,7 +12,7 @@ use crate::config::{self, Observer, UpdateMetrics};
 use crate::dqn::DqnConfig;
 use crate::eval::{evaluate, EvalConfig, EvalResult};
 use crate::ppo::PpoConfig;
-use crate::{env, git_commit, LearnerError, Trained};
+use crate::{env, git_commit, LearnerError};
 
 /// The algorithm and its hyperparameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,13 +47,6 @@ impl AlgoConfig {
         match self {
             AlgoConfig::Dqn(_) => "dqn",
             AlgoConfig::Ppo(_) => "ppo",
-        }
-    }
-
-    fn num_envs(&self) -> u32 {
-        match self {
-            AlgoConfig::Dqn(c) => c.num_envs,
-            AlgoConfig::Ppo(c) => c.num_envs,
         }
     }
 
@@ -151,20 +144,6 @@ impl Observer for MetricsFile<'_> {
     }
 }
 
-/// Trains with the configured algorithm on an already open env.
-pub fn train_on(
-    env: &mut dyn env::VecEnv,
-    algo: &AlgoConfig,
-    steps: u64,
-    seed: u64,
-    observer: &mut dyn Observer,
-) -> Result<Trained, LearnerError> {
-    match algo {
-        AlgoConfig::Dqn(c) => crate::dqn::train(env, c, steps, seed, observer),
-        AlgoConfig::Ppo(c) => crate::ppo::train(env, c, steps, seed, observer),
-    }
-}
-
 fn write_json(path: &Path, value: &impl Serialize) -> Result<(), LearnerError> {
     let text = serde_json::to_string_pretty(value).expect("serialisable");
     std::fs::write(path, text + "\n").map_err(|source| LearnerError::Io {
@@ -184,16 +163,20 @@ pub fn run(
         source,
     })?;
     let commit = git_commit();
-    let mut env = env::open(&spec.endpoint, &spec.env_id, spec.algo.num_envs())?;
     let mut metrics = MetricsFile::create(&spec.out.join("metrics.jsonl"), observer)?;
-    let mut trained = train_on(
-        env.as_mut(),
-        &spec.algo,
-        spec.steps,
-        spec.seed,
-        &mut metrics,
-    )?;
-    drop(env);
+    let mut trained = match &spec.algo {
+        AlgoConfig::Dqn(c) => {
+            let mut env = env::open(&spec.endpoint, &spec.env_id, c.num_envs)?;
+            crate::dqn::train(env.as_mut(), c, spec.steps, spec.seed, &mut metrics)?
+        }
+        AlgoConfig::Ppo(c) => {
+            let per_session = c.num_envs / c.env_sessions;
+            let envs = (0..c.env_sessions)
+                .map(|_| env::open(&spec.endpoint, &spec.env_id, per_session))
+                .collect::<Result<Vec<_>, _>>()?;
+            crate::ppo::train(envs, c, spec.steps, spec.seed, &mut metrics)?
+        }
+    };
 
     // Evaluate on a fresh session with one env per episode (episode k seeded 1e6 + seed·1e3 + k).
     let eval_cfg = EvalConfig {

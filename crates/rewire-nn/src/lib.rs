@@ -20,6 +20,7 @@ pub mod grad;
 pub mod init;
 pub mod mlp;
 pub mod normalizer;
+pub mod optim;
 pub mod policy;
 
 pub use checkpoint::{Checkpoint, Sidecar};
