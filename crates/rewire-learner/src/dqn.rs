@@ -21,7 +21,7 @@ use rewire_nn::{Activation, Checkpoint, QPolicy};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
-use crate::env::{EpisodeTracker, VecEnv};
+use crate::env::{process_cpu_seconds, EpisodeTracker, VecEnv};
 use crate::replay::{ReplayBuffer, Sample};
 use crate::{space_desc, LearnerError, Trained};
 
@@ -306,7 +306,7 @@ pub fn train(
                 loss_sum += loss;
                 q_sum += q_mean;
                 grad_steps += 1;
-                if grad_steps % cfg.target_update_interval == 0 {
+                if grad_steps.is_multiple_of(cfg.target_update_interval) {
                     sync_target(&varmap, &target_varmap, cfg.tau)?;
                 }
             }
@@ -332,6 +332,7 @@ pub fn train(
                     ("losses/td_loss", last_loss),
                     ("losses/q_values", last_q),
                     ("losses/gradient_steps", grad_steps as f64),
+                    ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
                 ],
             });
         }

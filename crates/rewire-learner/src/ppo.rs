@@ -160,7 +160,8 @@ impl Validate for PpoConfig {
             "must be at least 1".into()
         })?;
         check(
-            self.batch_size() % self.num_minibatches as usize == 0,
+            self.batch_size()
+                .is_multiple_of(self.num_minibatches as usize),
             "num_minibatches",
             || {
                 format!(

@@ -31,7 +31,7 @@ pub fn gae(
     n_envs: usize,
 ) -> (Vec<f32>, Vec<f32>) {
     let len = rewards.len();
-    assert!(n_envs > 0 && len % n_envs == 0);
+    assert!(n_envs > 0 && len.is_multiple_of(n_envs));
     assert!(
         values.len() == len
             && terminated.len() == len
@@ -41,14 +41,14 @@ pub fn gae(
     assert_eq!(last_values.len(), n_envs);
     let steps = len / n_envs;
     let mut adv = vec![0.0f32; len];
-    for e in 0..n_envs {
+    for (e, &last_value) in last_values.iter().enumerate() {
         let mut next_adv = 0.0f32;
         for t in (0..steps).rev() {
             let k = t * n_envs + e;
             let next_value = if t + 1 < steps {
                 values[k + n_envs]
             } else {
-                last_values[e]
+                last_value
             };
             let (bootstrap, continues) = if terminated[k] {
                 (0.0, 0.0)

@@ -100,6 +100,11 @@ pub struct Summary {
     pub train_wall_s: f64,
     /// Training throughput: env_steps / train_wall_s.
     pub sps: f64,
+    /// CPU seconds (user + system) the learner process used, all threads (the env server's
+    /// are not included). On a loaded machine this is the honest cost figure.
+    pub learner_cpu_s: Option<f64>,
+    /// The 1-, 5- and 15-minute load averages when the run ended.
+    pub loadavg_end: Option<String>,
     /// Training episodes finished.
     pub train_episodes: usize,
     /// Mean return of the last 20 training episodes (clean env rewards).
@@ -212,6 +217,10 @@ pub fn run(
         wall_s: start.elapsed().as_secs_f64(),
         train_wall_s: trained.wall_s,
         sps: trained.env_steps as f64 / trained.wall_s.max(1e-9),
+        learner_cpu_s: crate::env::process_cpu_seconds(),
+        loadavg_end: std::fs::read_to_string("/proc/loadavg")
+            .ok()
+            .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")),
         train_episodes: trained.episodes.len(),
         train_return_recent: recent,
         git_commit: commit,

@@ -107,6 +107,39 @@ pub fn orthogonal_mlp(
     Ok(())
 }
 
+/// PyTorch's default `nn.Linear` init, seeded: weights and biases uniform in ±1/√fan_in.
+/// (candle's CPU RNG cannot be seeded, so reproducible runs re-initialise with this or
+/// [`orthogonal_mlp`].)
+pub fn uniform_fan_in_mlp(
+    varmap: &VarMap,
+    prefix: &str,
+    mlp: &Mlp,
+    rng: &mut impl Rng,
+) -> candle_core::Result<()> {
+    let data = varmap.data().lock().expect("VarMap lock poisoned");
+    for name in Mlp::layer_names(mlp.layers().len() - 1) {
+        let full = if prefix.is_empty() {
+            name
+        } else {
+            format!("{prefix}.{name}")
+        };
+        let weight = data
+            .get(&format!("{full}.weight"))
+            .ok_or_else(|| candle_core::Error::Msg(format!("no variable {full}.weight")))?;
+        let (rows, cols) = weight.dims2()?;
+        let bound = 1.0 / (cols as f32).sqrt();
+        let w: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-bound..bound))
+            .collect();
+        weight.set(&Tensor::from_vec(w, (rows, cols), &Device::Cpu)?)?;
+        if let Some(bias) = data.get(&format!("{full}.bias")) {
+            let b: Vec<f32> = (0..rows).map(|_| rng.random_range(-bound..bound)).collect();
+            bias.set(&Tensor::from_vec(b, rows, &Device::Cpu)?)?;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -144,37 +177,4 @@ mod tests {
         check(3, 64);
         check(17, 17);
     }
-}
-
-/// PyTorch's default `nn.Linear` init, seeded: weights and biases uniform in ±1/√fan_in.
-/// (candle's CPU RNG cannot be seeded, so reproducible runs re-initialise with this or
-/// [`orthogonal_mlp`].)
-pub fn uniform_fan_in_mlp(
-    varmap: &VarMap,
-    prefix: &str,
-    mlp: &Mlp,
-    rng: &mut impl Rng,
-) -> candle_core::Result<()> {
-    let data = varmap.data().lock().expect("VarMap lock poisoned");
-    for name in Mlp::layer_names(mlp.layers().len() - 1) {
-        let full = if prefix.is_empty() {
-            name
-        } else {
-            format!("{prefix}.{name}")
-        };
-        let weight = data
-            .get(&format!("{full}.weight"))
-            .ok_or_else(|| candle_core::Error::Msg(format!("no variable {full}.weight")))?;
-        let (rows, cols) = weight.dims2()?;
-        let bound = 1.0 / (cols as f32).sqrt();
-        let w: Vec<f32> = (0..rows * cols)
-            .map(|_| rng.random_range(-bound..bound))
-            .collect();
-        weight.set(&Tensor::from_vec(w, (rows, cols), &Device::Cpu)?)?;
-        if let Some(bias) = data.get(&format!("{full}.bias")) {
-            let b: Vec<f32> = (0..rows).map(|_| rng.random_range(-bound..bound)).collect();
-            bias.set(&Tensor::from_vec(b, rows, &Device::Cpu)?)?;
-        }
-    }
-    Ok(())
 }

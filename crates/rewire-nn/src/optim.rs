@@ -175,7 +175,7 @@ mod tests {
                 .sum_all()
                 .unwrap();
             let mut g = loss_b.backward().unwrap();
-            crate::grad::clip_grad_norm(&mut g, &[b.clone()], 0.5).unwrap();
+            crate::grad::clip_grad_norm(&mut g, std::slice::from_ref(&b), 0.5).unwrap();
             theirs.step(&g).unwrap();
         }
         let x = a
