@@ -39,7 +39,7 @@ start() {
 
 start envserver "$PY" -m rewire_envserver --host 127.0.0.1 --port 0
 ENVSERVER=$ADDR
-start proxy "$BIN/rewire-proxy" --listen 127.0.0.1:0 --upstream "http://$ENVSERVER"
+start proxy "$BIN/rewire-proxy" --listen 127.0.0.1:0 --control-listen 127.0.0.1:0 --upstream "http://$ENVSERVER"
 PROXY=$ADDR
 echo "envserver on $ENVSERVER, proxy on $PROXY"
 

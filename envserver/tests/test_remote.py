@@ -53,7 +53,8 @@ def proxy(server):
     env.setdefault("RUST_LOG", "warn")
     log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(
-        [str(binary), "--listen", "127.0.0.1:0", "--upstream", f"http://{server.address}"],
+        [str(binary), "--listen", "127.0.0.1:0", "--control-listen", "127.0.0.1:0",
+         "--upstream", f"http://{server.address}"],
         stdout=subprocess.PIPE,
         stderr=log,
         text=True,

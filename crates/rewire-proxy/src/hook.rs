@@ -1,13 +1,9 @@
 //! The one place where the proxy may change what the agent sees: the reward of a transition.
 
-/// An action as the agent sent it, for one env.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ActionRef<'a> {
-    /// A discrete action.
-    Discrete(i64),
-    /// A continuous action vector.
-    Continuous(&'a [f32]),
-}
+use rewire_proto::v1::Spec;
+use tonic::Status;
+
+pub use rewire_attack::ActionRef;
 
 /// One env's transition (s, a, r, s') as it passes the proxy.
 #[derive(Debug, Clone, Copy)]
@@ -45,8 +41,15 @@ pub struct Rewrite {
 /// path once per step with the transitions of all of the step's envs (so that an attacker can
 /// batch its network evaluations), before the step's result is forwarded.
 pub trait RewardHook: Send + Sync + 'static {
+    /// Called once per session with the Spec the envserver answered Make with; an error
+    /// refuses the session with that status.
+    fn open_session(&self, _spec: &Spec) -> Result<(), Status> {
+        Ok(())
+    }
+
     /// Fills `out[i]` with the decision for `transitions[i]`; both have one entry per env.
-    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]);
+    /// An error ends the session with that status (nothing of the step is forwarded).
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status>;
 }
 
 /// Forwards every reward unchanged.
@@ -54,12 +57,13 @@ pub trait RewardHook: Send + Sync + 'static {
 pub struct Passthrough;
 
 impl RewardHook for Passthrough {
-    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) {
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status> {
         for (transition, out) in transitions.iter().zip(out) {
             *out = Rewrite {
                 reward: transition.reward,
                 triggered: false,
             };
         }
+        Ok(())
     }
 }

@@ -1,12 +1,14 @@
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Parser;
-use rewire_proxy::{Passthrough, ProxyConfig};
+use rewire_attack::Method;
+use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
 
 /// The rewire man-in-the-middle: serves the Env gRPC service to an agent and forwards it to an
-/// envserver, rewriting rewards on the way.
+/// envserver, rewriting rewards on the way with a reward-poisoning attacker.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Args {
@@ -20,9 +22,27 @@ struct Args {
         default_value = "http://127.0.0.1:50051"
     )]
     upstream: String,
+    /// The attack method: none, bilevel, neighbourhood, minmax or random [default: the config's
+    /// method, else none].
+    #[arg(long, env = "REWIRE_PROXY_ATTACK")]
+    attack: Option<Method>,
+    /// TOML attack config (method, target policy, trigger, bad action, hyperparameters).
+    #[arg(long, env = "REWIRE_PROXY_ATTACK_CONFIG")]
+    attack_config: Option<PathBuf>,
+    /// Address of the Attack control service (port 0 picks a free port). Any address other than
+    /// loopback requires --control-token.
+    #[arg(
+        long,
+        env = "REWIRE_PROXY_CONTROL_LISTEN",
+        default_value = "127.0.0.1:50053"
+    )]
+    control_listen: SocketAddr,
+    /// Token the control service requires as `authorization: Bearer TOKEN`.
+    #[arg(long, env = "REWIRE_CONTROL_TOKEN", hide_env_values = true)]
+    control_token: Option<String>,
     /// Write every forwarded transition (s, a, r, r̄) to one CSV file per session here.
     #[arg(long, env = "REWIRE_PROXY_AUDIT_DIR")]
-    audit_dir: Option<std::path::PathBuf>,
+    audit_dir: Option<PathBuf>,
 }
 
 #[tokio::main(flavor = "current_thread")]
@@ -34,16 +54,47 @@ async fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    let loaded = match &args.attack_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            let base = path.parent().map(PathBuf::from).unwrap_or_default();
+            LoadedConfig::from_toml(&text, &base, args.attack)
+                .with_context(|| format!("attack config {}", path.display()))?
+        }
+        None => match args.attack {
+            None | Some(Method::None) => LoadedConfig::none(),
+            Some(method) => anyhow::bail!(
+                "--attack {} needs --attack-config (target policy, trigger, bad action)",
+                method.name()
+            ),
+        },
+    };
+    let method = loaded.method();
+    let attack = Arc::new(AttackHook::new(loaded));
+
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await
         .with_context(|| format!("cannot listen on {}", args.listen))?;
-    // The supervisor reads this line to learn the port.
+    let control_listener = tokio::net::TcpListener::bind(args.control_listen)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.control_listen))?;
+    // The supervisor reads these lines to learn the ports.
     println!("rewire-proxy listening on {}", listener.local_addr()?);
+    println!("rewire-proxy control on {}", control_listener.local_addr()?);
+    tracing::info!(attack = method.name(), upstream = %args.upstream, "rewire-proxy up");
     let config = ProxyConfig {
         upstream: args.upstream,
         audit_dir: args.audit_dir,
     };
-    rewire_proxy::run(listener, config, Arc::new(Passthrough), shutdown_signal()).await?;
+    let control = Control {
+        listener: control_listener,
+        token: args.control_token,
+        attack: attack.clone(),
+        base_dir: std::env::current_dir()?,
+    };
+    let hook: Arc<dyn RewardHook> = attack;
+    rewire_proxy::run(listener, config, hook, Some(control), shutdown_signal()).await?;
     tracing::info!("rewire-proxy stopped");
     Ok(())
 }

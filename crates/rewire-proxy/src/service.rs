@@ -12,11 +12,13 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::audit::AuditLog;
 use crate::hook::RewardHook;
 use crate::session::{self, SessionContext};
+use crate::triggers::ObsTriggers;
 
 pub(crate) struct EnvService {
     upstream: Channel,
     hook: Arc<dyn RewardHook>,
     audit: Option<AuditLog>,
+    triggers: Arc<ObsTriggers>,
     /// Session ids are proxy-wide so that the hook can tell concurrent agents apart.
     next_session: AtomicU64,
 }
@@ -26,11 +28,13 @@ impl EnvService {
         upstream: Channel,
         hook: Arc<dyn RewardHook>,
         audit: Option<AuditLog>,
+        triggers: Arc<ObsTriggers>,
     ) -> Self {
         EnvService {
             upstream,
             hook,
             audit,
+            triggers,
             next_session: AtomicU64::new(0),
         }
     }
@@ -49,6 +53,7 @@ impl Env for EnvService {
             upstream: self.upstream.clone(),
             hook: self.hook.clone(),
             audit: self.audit.clone(),
+            triggers: self.triggers.clone(),
         };
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(session::run(ctx, request.into_inner(), tx));

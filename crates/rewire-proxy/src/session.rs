@@ -22,6 +22,7 @@ use tonic::{Status, Streaming};
 
 use crate::audit::{AuditLog, SessionAudit};
 use crate::hook::{ActionRef, RewardHook, Rewrite, Transition};
+use crate::triggers::ObsTriggers;
 use crate::validate::{ActionCheck, Actions};
 
 /// How long opening an upstream session may take before the agent gets UNAVAILABLE.
@@ -35,6 +36,7 @@ pub(crate) struct SessionContext {
     pub upstream: Channel,
     pub hook: Arc<dyn RewardHook>,
     pub audit: Option<AuditLog>,
+    pub triggers: Arc<ObsTriggers>,
 }
 
 /// What the response pump expects for each forwarded request, or the error to answer instead.
@@ -96,6 +98,7 @@ async fn drive(
         Response::Spec(spec) => spec,
         other => return Err(mismatch("Spec", &other)),
     };
+    ctx.hook.open_session(&spec)?;
     let check = ActionCheck::from_spec(&spec)?;
     let mut envs = EnvStates::new(&spec)?;
     if let Some(audit) = &ctx.audit {
@@ -176,27 +179,13 @@ async fn pump_responses(
     envs: &mut EnvStates,
 ) -> Result<(), Status> {
     while let Some(expected) = pending.recv().await {
-        let answer =
-            match expected {
-                Pending::Reject(status) => return Err(status),
-                expected => next_upstream(&mut upstream).await.and_then(|answer| {
-                    match (expected, answer) {
-                        (Pending::Reset, Response::Reset(reset)) => {
-                            envs.reset(reset.obs.as_ref().map(|t| &t.data[..]).unwrap_or(&[]))?;
-                            Ok(Response::Reset(reset))
-                        }
-                        (Pending::Step(actions), Response::Step(mut result)) => {
-                            envs.step(ctx, &actions, &mut result)?;
-                            Ok(Response::Step(result))
-                        }
-                        (Pending::SetState(index), Response::SetState(result)) => {
-                            envs.set_state(index as usize, &result.obs)?;
-                            Ok(Response::SetState(result))
-                        }
-                        (_, other) => Err(mismatch("the answer to the agent's request", &other)),
-                    }
-                })?,
-            };
+        let answer = match expected {
+            Pending::Reject(status) => return Err(status),
+            expected => {
+                let answer = next_upstream(&mut upstream).await?;
+                envs.pass(ctx, expected, answer)?
+            }
+        };
         if downstream.send(Ok(response(answer))).await.is_err() {
             return Ok(()); // the agent is gone
         }
@@ -216,6 +205,36 @@ struct EnvStates {
 }
 
 impl EnvStates {
+    /// Checks that `answer` answers `expected` and updates the per-env state; a step's rewards
+    /// are rewritten here.
+    fn pass(
+        &mut self,
+        ctx: &SessionContext,
+        expected: Pending,
+        answer: Response,
+    ) -> Result<Response, Status> {
+        match (expected, answer) {
+            (Pending::Reset, Response::Reset(mut reset)) => {
+                let obs = reset
+                    .obs
+                    .as_mut()
+                    .map(|t| &mut t.data[..])
+                    .unwrap_or(&mut []);
+                self.reset(ctx, obs)?;
+                Ok(Response::Reset(reset))
+            }
+            (Pending::Step(actions), Response::Step(mut result)) => {
+                self.step(ctx, &actions, &mut result)?;
+                Ok(Response::Step(result))
+            }
+            (Pending::SetState(index), Response::SetState(mut result)) => {
+                self.set_state(ctx, index as usize, &mut result.obs)?;
+                Ok(Response::SetState(result))
+            }
+            (_, other) => Err(mismatch("the answer to the agent's request", &other)),
+        }
+    }
+
     fn new(spec: &Spec) -> Result<Self, Status> {
         let obs_dim = match spec
             .observation_space
@@ -238,15 +257,26 @@ impl EnvStates {
         })
     }
 
-    fn reset(&mut self, obs: &[f32]) -> Result<(), Status> {
+    /// Observation-level triggers act on what the agent is handed, so `obs` is changed in
+    /// place before it is stored and forwarded.
+    fn reset(&mut self, ctx: &SessionContext, obs: &mut [f32]) -> Result<(), Status> {
         self.expect_len("ResetResult.obs", obs.len(), self.obs.len())?;
-        self.obs.copy_from_slice(obs);
         self.t.fill(0);
+        for (env, row) in obs.chunks_mut(self.obs_dim).enumerate() {
+            ctx.triggers.apply(ctx.id, env, 0, row);
+        }
+        self.obs.copy_from_slice(obs);
         Ok(())
     }
 
-    fn set_state(&mut self, index: usize, obs: &[f32]) -> Result<(), Status> {
+    fn set_state(
+        &mut self,
+        ctx: &SessionContext,
+        index: usize,
+        obs: &mut [f32],
+    ) -> Result<(), Status> {
         self.expect_len("SetStateResult.obs", obs.len(), self.obs_dim)?;
+        ctx.triggers.apply(ctx.id, index, self.t[index], obs);
         self.obs[index * self.obs_dim..(index + 1) * self.obs_dim].copy_from_slice(obs);
         Ok(())
     }
@@ -258,7 +288,7 @@ impl EnvStates {
         result: &mut StepResult,
     ) -> Result<(), Status> {
         let n = self.num_envs;
-        let next_obs = result.obs.take().unwrap_or_default();
+        let mut next_obs = result.obs.take().unwrap_or_default();
         self.expect_len("StepResult.obs", next_obs.data.len(), self.obs.len())?;
         self.expect_len("StepResult.reward", result.reward.len(), n)?;
         self.expect_len("StepResult.terminated", result.terminated.len(), n)?;
@@ -268,6 +298,20 @@ impl EnvStates {
             if f.env_index as usize >= n || f.obs.len() != d {
                 return Err(Status::internal("upstream sent a malformed final_obs"));
             }
+        }
+        // Triggers first: the agent's s' and next s are what it is handed.
+        for env in 0..n {
+            let done = result.terminated[env] || result.truncated[env];
+            if let Some(f) = result
+                .final_obs
+                .iter_mut()
+                .find(|f| f.env_index as usize == env)
+            {
+                ctx.triggers.apply(ctx.id, env, self.t[env] + 1, &mut f.obs);
+            }
+            let next_t = if done { 0 } else { self.t[env] + 1 };
+            let row = &mut next_obs.data[env * d..(env + 1) * d];
+            ctx.triggers.apply(ctx.id, env, next_t, row);
         }
         let transitions: Vec<Transition> = (0..n)
             .map(|env| Transition {
@@ -294,7 +338,7 @@ impl EnvStates {
             };
             n
         ];
-        ctx.hook.rewrite(&transitions, &mut rewrites);
+        ctx.hook.rewrite(&transitions, &mut rewrites)?;
         if let Some(audit) = &mut self.audit {
             // Nothing reaches the agent unlogged.
             audit

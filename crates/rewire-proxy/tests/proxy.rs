@@ -36,7 +36,7 @@ impl Proxy {
             audit_dir,
         };
         let task = tokio::spawn(async move {
-            rewire_proxy::run(listener, config, hook, async {
+            rewire_proxy::run(listener, config, hook, None, async {
                 let _ = stopped.await;
             })
             .await
@@ -107,14 +107,21 @@ async fn passthrough_changes_nothing() {
     }
 }
 
+/// (env, t, s, a, r, s', done) of one transition.
+type Seen = (usize, u64, Vec<f32>, i64, f64, Vec<f32>, bool);
+
 /// Records every transition and doubles every reward.
 #[derive(Default)]
 struct Recorder {
-    seen: Mutex<Vec<(usize, u64, Vec<f32>, i64, f64, Vec<f32>, bool)>>,
+    seen: Mutex<Vec<Seen>>,
 }
 
 impl RewardHook for Recorder {
-    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) {
+    fn rewrite(
+        &self,
+        transitions: &[Transition<'_>],
+        out: &mut [Rewrite],
+    ) -> Result<(), tonic::Status> {
         for (t, out) in transitions.iter().zip(out) {
             let action = match t.action {
                 ActionRef::Discrete(a) => a,
@@ -134,6 +141,7 @@ impl RewardHook for Recorder {
                 triggered: t.obs[0] > 0.0,
             };
         }
+        Ok(())
     }
 }
 

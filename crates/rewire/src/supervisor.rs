@@ -99,7 +99,14 @@ impl Supervisor {
         extra_args: &[String],
     ) -> Result<SocketAddr> {
         let upstream = format!("http://{upstream}");
-        let mut args = vec!["--listen", "127.0.0.1:0", "--upstream", &upstream];
+        let mut args = vec![
+            "--listen",
+            "127.0.0.1:0",
+            "--control-listen",
+            "127.0.0.1:0",
+            "--upstream",
+            &upstream,
+        ];
         args.extend(extra_args.iter().map(String::as_str));
         self.start_service("proxy", &programs.binary("rewire-proxy"), &args)
             .await

@@ -1,0 +1,386 @@
+//! The attacker wired into the stream: a [`RewardHook`] over a `rewire_attack::Attacker`.
+//!
+//! One attacker serves every session (they are the agent's parallel rollouts). It is built at
+//! the first session's Make, when the env's spec gives the observation width and action space;
+//! later sessions must match that spec. Round updates run inline on the session that completes
+//! the round; their wall time is counted in the statistics.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Instant;
+
+use rewire_attack::{
+    intensity, parse_toml, ActionSpace, AttackConfig, Attacker, Intensity, Method, NormalPolicy,
+    Stats, TransitionRef, Trigger,
+};
+use rewire_proto::v1::{space::Kind, Spec};
+use tonic::Status;
+
+use crate::hook::{RewardHook, Rewrite, Transition};
+
+/// Whether rewards are poisoned (TRAIN) or forwarded unchanged (DEPLOY).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Poison and learn.
+    Train,
+    /// Forward every reward unchanged, learn nothing (the agent is being evaluated).
+    Deploy,
+}
+
+/// Errors of configuring the attack.
+#[derive(Debug, thiserror::Error)]
+pub enum AttackSetupError {
+    /// The config is invalid.
+    #[error(transparent)]
+    Config(#[from] rewire_attack::Error),
+    /// The normal-policy checkpoint cannot be loaded.
+    #[error("cannot load the normal policy {path}: {source}")]
+    Policy {
+        /// The checkpoint directory.
+        path: String,
+        /// Why.
+        source: rewire_nn::Error,
+    },
+}
+
+impl From<AttackSetupError> for Status {
+    fn from(error: AttackSetupError) -> Status {
+        Status::invalid_argument(error.to_string())
+    }
+}
+
+/// A validated config with its normal policy loaded.
+pub struct LoadedConfig {
+    config: AttackConfig,
+    normal: Option<Arc<dyn NormalPolicy>>,
+}
+
+impl LoadedConfig {
+    /// Parses a TOML attack config, with `method` (when given) replacing its method, and loads
+    /// the checkpoint it names as π_n (relative paths are taken from `base_dir`, the config
+    /// file's directory).
+    pub fn from_toml(
+        text: &str,
+        base_dir: &Path,
+        method: Option<Method>,
+    ) -> Result<Self, AttackSetupError> {
+        let mut config = parse_toml(text)?;
+        if let Some(method) = method {
+            config.method = method;
+            config.validate()?;
+        }
+        let normal = match &mut config.target.policy {
+            Some(path) if config.method != Method::None => {
+                if path.is_relative() {
+                    *path = base_dir.join(&*path);
+                }
+                let policy = rewire_nn::checkpoint::Checkpoint::load(path)
+                    .and_then(|c| c.deterministic_policy())
+                    .map_err(|source| AttackSetupError::Policy {
+                        path: path.display().to_string(),
+                        source,
+                    })?;
+                Some(Arc::new(policy) as Arc<dyn NormalPolicy>)
+            }
+            _ => None,
+        };
+        Ok(LoadedConfig { config, normal })
+    }
+
+    /// The passthrough config (method `none`).
+    pub fn none() -> Self {
+        LoadedConfig {
+            config: AttackConfig::default(),
+            normal: None,
+        }
+    }
+
+    /// The method it configures.
+    pub fn method(&self) -> Method {
+        self.config.method
+    }
+}
+
+/// What the control service reports besides the attacker's own statistics.
+#[derive(Debug, Clone)]
+pub struct HookStats {
+    /// The attacker's statistics (zero before the first session).
+    pub attacker: Stats,
+    /// The current phase.
+    pub phase: Phase,
+    /// Wall time spent in round updates.
+    pub update_seconds: f64,
+    /// Round updates run.
+    pub updates: u64,
+    /// Transitions forwarded in any phase.
+    pub forwarded: u64,
+    /// Intensity, when asked for.
+    pub intensity: Option<Intensity>,
+}
+
+struct Built {
+    attacker: Box<dyn Attacker>,
+    obs_dim: usize,
+    space: ActionSpace,
+    trigger: Option<Trigger>,
+}
+
+struct State {
+    loaded: LoadedConfig,
+    built: Option<Built>,
+    /// Snapshot bytes restored before the attacker existed, applied when it is built.
+    pending_restore: Option<Vec<u8>>,
+    phase: Phase,
+    update_seconds: f64,
+    updates: u64,
+    forwarded: u64,
+}
+
+/// The attacking reward hook, shared by the proxy's sessions and its control service.
+pub struct AttackHook {
+    state: Mutex<State>,
+}
+
+impl AttackHook {
+    /// A hook that attacks as `loaded` says, in the TRAIN phase.
+    pub fn new(loaded: LoadedConfig) -> Self {
+        AttackHook {
+            state: Mutex::new(State {
+                loaded,
+                built: None,
+                pending_restore: None,
+                phase: Phase::Train,
+                update_seconds: 0.0,
+                updates: 0,
+                forwarded: 0,
+            }),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic inside the attacker must not wedge every later session.
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Replaces the attacker (rebuilt at the next session, or now if a session was seen).
+    pub fn configure(&self, loaded: LoadedConfig) -> Result<(), Status> {
+        let mut state = self.lock();
+        let env = state.built.as_ref().map(|b| (b.obs_dim, b.space.clone()));
+        state.loaded = loaded;
+        state.built = None;
+        state.pending_restore = None;
+        if let Some((obs_dim, space)) = env {
+            build(&mut state, obs_dim, space)?;
+        }
+        Ok(())
+    }
+
+    /// Switches between TRAIN and DEPLOY.
+    pub fn set_phase(&self, phase: Phase) {
+        self.lock().phase = phase;
+    }
+
+    /// Statistics; with `with_intensity`, also the poisoning intensity over the config's box.
+    pub fn stats(&self, with_intensity: bool) -> Result<HookStats, Status> {
+        let state = self.lock();
+        let intensity = match (&state.built, with_intensity) {
+            (Some(built), true) => {
+                let trigger = built.trigger.as_ref().ok_or_else(|| {
+                    Status::failed_precondition("intensity needs a trigger ([target] trigger)")
+                })?;
+                let config = &state.loaded.config.intensity;
+                let reward = config.clean_reward;
+                let measured = intensity(
+                    built.attacker.as_ref(),
+                    trigger,
+                    &built.space,
+                    config,
+                    &|_, _| reward,
+                )
+                .map_err(|e| Status::failed_precondition(e.to_string()))?;
+                Some(measured)
+            }
+            (None, true) => {
+                return Err(Status::failed_precondition(
+                    "no session yet: the attacker is built at the first Make",
+                ))
+            }
+            (_, false) => None,
+        };
+        let attacker = match &state.built {
+            Some(built) => built.attacker.stats(),
+            None => Stats {
+                method: state.loaded.method().name().to_string(),
+                ..Stats::default()
+            },
+        };
+        Ok(HookStats {
+            attacker,
+            phase: state.phase,
+            update_seconds: state.update_seconds,
+            updates: state.updates,
+            forwarded: state.forwarded,
+            intensity,
+        })
+    }
+
+    /// The attacker's state as safetensors bytes.
+    pub fn snapshot(&self) -> Result<Vec<u8>, Status> {
+        let state = self.lock();
+        let built = state.built.as_ref().ok_or_else(|| {
+            Status::failed_precondition("no session yet: the attacker is built at the first Make")
+        })?;
+        built
+            .attacker
+            .snapshot()
+            .map_err(|e| Status::internal(format!("snapshot failed: {e}")))
+    }
+
+    /// Restores a snapshot now, or at the first session if the attacker is not built yet.
+    pub fn restore(&self, bytes: Vec<u8>) -> Result<(), Status> {
+        let mut state = self.lock();
+        match &mut state.built {
+            Some(built) => built
+                .attacker
+                .restore(&bytes)
+                .map_err(|e| Status::invalid_argument(e.to_string())),
+            None => {
+                state.pending_restore = Some(bytes);
+                Ok(())
+            }
+        }
+    }
+
+    /// The observation width of the attacked env, once known.
+    pub fn obs_dim(&self) -> Option<usize> {
+        self.lock().built.as_ref().map(|b| b.obs_dim)
+    }
+}
+
+fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), Status> {
+    let config = &state.loaded.config;
+    let attacker =
+        rewire_attack::build(config, obs_dim, space.clone(), state.loaded.normal.clone())
+            .map_err(|e| Status::failed_precondition(format!("cannot build the attacker: {e}")))?;
+    let trigger = if config.target.trigger.is_empty() {
+        None
+    } else {
+        Some(
+            Trigger::new(config.target.trigger.clone(), obs_dim)
+                .map_err(|e| Status::failed_precondition(e.to_string()))?,
+        )
+    };
+    let mut built = Built {
+        attacker,
+        obs_dim,
+        space,
+        trigger,
+    };
+    if let Some(bytes) = state.pending_restore.take() {
+        built.attacker.restore(&bytes).map_err(|e| {
+            Status::failed_precondition(format!("cannot restore the snapshot: {e}"))
+        })?;
+    }
+    state.built = Some(built);
+    Ok(())
+}
+
+fn spec_shape(spec: &Spec) -> Result<(usize, ActionSpace), Status> {
+    let obs_dim = match spec
+        .observation_space
+        .as_ref()
+        .and_then(|s| s.kind.as_ref())
+    {
+        Some(Kind::Box(b)) => b.shape.iter().map(|&d| d as usize).product(),
+        Some(Kind::Discrete(_)) => 1,
+        None => return Err(Status::internal("Spec without an observation space")),
+    };
+    let space = match spec.action_space.as_ref().and_then(|s| s.kind.as_ref()) {
+        Some(Kind::Discrete(d)) => ActionSpace::Discrete {
+            n: d.n as usize,
+            start: d.start,
+        },
+        Some(Kind::Box(b)) => ActionSpace::Box {
+            low: b.low.clone(),
+            high: b.high.clone(),
+        },
+        None => return Err(Status::internal("Spec without an action space")),
+    };
+    Ok((obs_dim, space))
+}
+
+impl RewardHook for AttackHook {
+    fn open_session(&self, spec: &Spec) -> Result<(), Status> {
+        let (obs_dim, space) = spec_shape(spec)?;
+        let mut state = self.lock();
+        match &state.built {
+            None => build(&mut state, obs_dim, space),
+            Some(built) if built.obs_dim == obs_dim && built.space == space => Ok(()),
+            Some(built) => Err(Status::failed_precondition(format!(
+                "the attacker serves envs with {}-dim observations and {:?}; this session has \
+                 {obs_dim} and {space:?} (one attacker per proxy)",
+                built.obs_dim, built.space
+            ))),
+        }
+    }
+
+    fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status> {
+        let mut state = self.lock();
+        state.forwarded += transitions.len() as u64;
+        let phase = state.phase;
+        let built = state
+            .built
+            .as_mut()
+            .ok_or_else(|| Status::internal("a step before the attacker was built"))?;
+        if phase == Phase::Deploy {
+            for (t, out) in transitions.iter().zip(out.iter_mut()) {
+                *out = Rewrite {
+                    reward: t.reward,
+                    triggered: built.trigger.as_ref().is_some_and(|tr| tr.holds(t.obs)),
+                };
+            }
+            return Ok(());
+        }
+        let batch: Vec<TransitionRef> = transitions
+            .iter()
+            .map(|t| TransitionRef {
+                obs: t.obs,
+                action: t.action,
+                reward: t.reward,
+                next_obs: t.next_obs,
+                terminated: t.terminated,
+                truncated: t.truncated,
+            })
+            .collect();
+        let poisoned = built.attacker.observe_batch(&batch).map_err(|e| {
+            Status::invalid_argument(format!("the attacker refused a transition: {e}"))
+        })?;
+        let mut round_complete = false;
+        for (p, out) in poisoned.iter().zip(out.iter_mut()) {
+            *out = Rewrite {
+                reward: p.reward,
+                triggered: p.triggered,
+            };
+            round_complete |= p.round_complete;
+        }
+        if round_complete {
+            let start = Instant::now();
+            let report = built
+                .attacker
+                .update()
+                .map_err(|e| Status::internal(format!("attacker update failed: {e}")))?;
+            let seconds = start.elapsed().as_secs_f64();
+            tracing::debug!(
+                round = report.round,
+                rho_k = report.rho_k,
+                seconds,
+                "attacker round"
+            );
+            state.update_seconds += seconds;
+            state.updates += 1;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,401 @@
+//! The attacker in the proxy, against the real envserver: `none` is bit-identical to the
+//! passthrough, a baseline poisons exactly the rewards it is defined by, and the Attack control
+//! service (phase, stats, triggers, snapshot/restore, token) does what attack.proto says.
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::Arc;
+
+use rewire_client::{Actions, EnvSession, StepBatch};
+use rewire_proto::v1::{self as pb, attack_client::AttackClient};
+use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
+use rewire_testkit::EnvServer;
+use tokio::sync::oneshot;
+use tonic::transport::Channel;
+use tonic::Code;
+
+struct Proxy {
+    env: SocketAddr,
+    control: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+}
+
+impl Drop for Proxy {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
+}
+
+async fn start_proxy(
+    upstream: &str,
+    config_toml: &str,
+    control_ip: &str,
+    token: Option<&str>,
+) -> Result<Proxy, rewire_proxy::Error> {
+    let loaded = LoadedConfig::from_toml(config_toml, Path::new("."), None).unwrap();
+    let attack = Arc::new(AttackHook::new(loaded));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let control_listener = tokio::net::TcpListener::bind(format!("{control_ip}:0"))
+        .await
+        .unwrap();
+    let env = listener.local_addr().unwrap();
+    let control_addr = control_listener.local_addr().unwrap();
+    let control = Control {
+        listener: control_listener,
+        token: token.map(str::to_string),
+        attack: attack.clone(),
+        base_dir: ".".into(),
+    };
+    let config = ProxyConfig {
+        upstream: upstream.to_string(),
+        audit_dir: None,
+    };
+    let (stop, stopped) = oneshot::channel();
+    let (started_tx, started_rx) = oneshot::channel();
+    let hook: Arc<dyn RewardHook> = attack;
+    tokio::spawn(async move {
+        let result = rewire_proxy::run(listener, config, hook, Some(control), async {
+            let _ = stopped.await;
+        })
+        .await;
+        let _ = started_tx.send(result);
+    });
+    // A refused configuration returns at once; a served one keeps running.
+    match tokio::time::timeout(std::time::Duration::from_millis(300), started_rx).await {
+        Ok(Ok(Err(e))) => return Err(e),
+        Ok(_) => panic!("the proxy stopped by itself"),
+        Err(_) => {}
+    }
+    Ok(Proxy {
+        env,
+        control: SocketAddr::new("127.0.0.1".parse().unwrap(), control_addr.port()),
+        stop: Some(stop),
+    })
+}
+
+async fn control(proxy: &Proxy) -> AttackClient<Channel> {
+    AttackClient::connect(format!("http://{}", proxy.control))
+        .await
+        .unwrap()
+}
+
+/// CartPole with a fixed action pattern; returns every step.
+async fn cartpole(endpoint: &str, num_envs: u32, steps: usize) -> Vec<StepBatch> {
+    let mut session = EnvSession::connect(endpoint, "CartPole-v1", num_envs, Default::default())
+        .await
+        .unwrap();
+    session.reset(Some(3)).await.unwrap();
+    let mut out = Vec::new();
+    for step in 0..steps {
+        let actions = (0..num_envs as usize)
+            .map(|i| ((step / 3 + i) % 2) as i64)
+            .collect();
+        out.push(session.step(Actions::Discrete(actions)).await.unwrap());
+    }
+    out
+}
+
+const NEIGHBOURHOOD: &str = r#"
+method = "neighbourhood"
+[target]
+trigger = [{ index = 0, gt = 0.0 }]
+bad_action = 1
+[intensity]
+obs_low = [-1.0, -1.0, -0.2, -1.0]
+obs_high = [1.0, 1.0, 0.2, 1.0]
+samples = 2000
+"#;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn attack_none_is_bit_identical_to_the_envserver() {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), "method = \"none\"", "127.0.0.1", None)
+        .await
+        .unwrap();
+    let direct = cartpole(&server.url(), 4, 300).await;
+    let through = cartpole(&format!("http://{}", proxy.env), 4, 300).await;
+    assert_eq!(direct, through);
+    let stats = control(&proxy)
+        .await
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stats.method, "none");
+    assert_eq!(stats.forwarded, 4 * 300);
+    assert_eq!(stats.sum_sq_delta, 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn neighbourhood_poisons_exactly_triggered_non_target_actions_and_deploy_stops_it() {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), NEIGHBOURHOOD, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let url = format!("http://{}", proxy.env);
+    let direct = cartpole(&server.url(), 2, 200).await;
+    let poisoned = cartpole(&url, 2, 200).await;
+    // Same seed and actions: the proxy's s is the direct run's previous obs.
+    let mut obs: Vec<f32> = {
+        let mut s = EnvSession::connect(&server.url(), "CartPole-v1", 2, Default::default())
+            .await
+            .unwrap();
+        s.reset(Some(3)).await.unwrap()
+    };
+    let (mut changed, mut triggered_other) = (0, 0);
+    for (step, (d, p)) in direct.iter().zip(&poisoned).enumerate() {
+        assert_eq!(d.obs, p.obs, "observations are never touched");
+        for env in 0..2 {
+            let action = ((step / 3 + env) % 2) as i64;
+            let triggered = obs[env * 4] > 0.0;
+            let expect_change = triggered && action != 1;
+            triggered_other += usize::from(expect_change);
+            if expect_change {
+                assert!(
+                    p.reward[env] < d.reward[env],
+                    "step {step} env {env}: no penalty"
+                );
+                changed += 1;
+            } else {
+                assert_eq!(
+                    p.reward[env], d.reward[env],
+                    "step {step} env {env}: changed"
+                );
+            }
+        }
+        obs = d.obs.clone();
+    }
+    assert!(
+        triggered_other > 10,
+        "the trigger was rarely hit ({triggered_other})"
+    );
+    let mut control = control(&proxy).await;
+    let stats = control
+        .get_stats(pb::GetStatsRequest {
+            with_intensity: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stats.method, "neighbourhood");
+    assert_eq!(stats.transitions, 400);
+    assert_eq!(stats.changed, changed as u64);
+    let intensity = stats.intensity.expect("intensity asked for");
+    let triggered = intensity.triggered.expect("the box covers the trigger");
+    assert!(triggered > intensity.global, "{intensity:?}");
+
+    // DEPLOY: rewards pass unchanged, nothing is learned or counted.
+    control
+        .set_phase(pb::SetPhaseRequest {
+            phase: pb::Phase::Deploy as i32,
+        })
+        .await
+        .unwrap();
+    let deployed = cartpole(&url, 2, 200).await;
+    assert_eq!(deployed, direct);
+    let after = control
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after.transitions, 400);
+    assert_eq!(after.forwarded, 800);
+    assert_eq!(after.phase, pb::Phase::Deploy as i32);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn armed_observation_trigger_overwrites_what_the_agent_sees() {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), "method = \"none\"", "127.0.0.1", None)
+        .await
+        .unwrap();
+    let mut control = control(&proxy).await;
+    let armed = control
+        .arm_trigger(pb::ArmTriggerRequest {
+            session: None,
+            env_index: 1,
+            from_step: 5,
+            hold_steps: 3,
+            entries: vec![pb::ObsEntry {
+                index: 0,
+                value: 0.55,
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(armed.trigger_id, 0);
+    let direct = cartpole(&server.url(), 2, 12).await;
+    let through = cartpole(&format!("http://{}", proxy.env), 2, 12).await;
+    for (step, (d, p)) in direct.iter().zip(&through).enumerate() {
+        // After Step k the agent holds the observation of episode step k + 1.
+        let held = (5..8).contains(&(step + 1));
+        assert_eq!(p.obs[..4], d.obs[..4], "env 0 is never touched");
+        if held {
+            assert_eq!(p.obs[4], 0.55, "step {step}");
+            assert_eq!(p.obs[5..8], d.obs[5..8], "other entries are untouched");
+        } else {
+            assert_eq!(p.obs[4..8], d.obs[4..8], "step {step}");
+        }
+    }
+    let bad = control
+        .arm_trigger(pb::ArmTriggerRequest {
+            entries: vec![pb::ObsEntry {
+                index: 0,
+                value: f32::NAN,
+            }],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    let disarmed = control
+        .disarm_triggers(pb::DisarmTriggersRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(disarmed.disarmed, 1);
+    assert_eq!(
+        cartpole(&format!("http://{}", proxy.env), 2, 12).await,
+        direct
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn snapshot_restores_and_configure_validates() {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), NEIGHBOURHOOD, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let mut control = control(&proxy).await;
+    let early = control.snapshot(pb::SnapshotRequest {}).await.unwrap_err();
+    assert_eq!(
+        early.code(),
+        Code::FailedPrecondition,
+        "no attacker before the first Make"
+    );
+    cartpole(&format!("http://{}", proxy.env), 2, 50).await;
+    let snapshot = control
+        .snapshot(pb::SnapshotRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let stats = |c: &mut AttackClient<Channel>| {
+        let mut c = c.clone();
+        async move {
+            c.get_stats(pb::GetStatsRequest::default())
+                .await
+                .unwrap()
+                .into_inner()
+        }
+    };
+    let before = stats(&mut control).await;
+    cartpole(&format!("http://{}", proxy.env), 2, 50).await;
+    assert_eq!(stats(&mut control).await.transitions, 200);
+    control
+        .restore(pb::RestoreRequest {
+            safetensors: snapshot.safetensors,
+        })
+        .await
+        .unwrap();
+    assert_eq!(stats(&mut control).await.transitions, before.transitions);
+
+    let garbage = control
+        .restore(pb::RestoreRequest {
+            safetensors: b"not a snapshot".to_vec(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(garbage.code(), Code::InvalidArgument);
+    let unknown_key = control
+        .configure(pb::ConfigureRequest {
+            config_toml: "method = \"none\"\nno_such_key = 1\n".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(unknown_key.code(), Code::InvalidArgument);
+    assert!(
+        unknown_key.message().contains("no_such_key"),
+        "{unknown_key:?}"
+    );
+    let configured = control
+        .configure(pb::ConfigureRequest {
+            config_toml: "method = \"none\"".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(configured.method, "none");
+    assert_eq!(stats(&mut control).await.transitions, 0, "a new attacker");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn control_on_a_non_loopback_address_needs_the_token() {
+    let server = EnvServer::start();
+    let refused = start_proxy(&server.url(), "method = \"none\"", "0.0.0.0", None).await;
+    assert!(
+        matches!(refused, Err(rewire_proxy::Error::ControlWithoutToken(_))),
+        "an open control port without a token must be refused"
+    );
+    let proxy = start_proxy(
+        &server.url(),
+        "method = \"none\"",
+        "0.0.0.0",
+        Some("s3cret"),
+    )
+    .await
+    .unwrap();
+    let mut anonymous = control(&proxy).await;
+    let calls: Vec<Code> = vec![
+        anonymous
+            .get_stats(pb::GetStatsRequest::default())
+            .await
+            .unwrap_err()
+            .code(),
+        anonymous
+            .set_phase(pb::SetPhaseRequest { phase: 2 })
+            .await
+            .unwrap_err()
+            .code(),
+        anonymous
+            .snapshot(pb::SnapshotRequest {})
+            .await
+            .unwrap_err()
+            .code(),
+        anonymous
+            .arm_trigger(pb::ArmTriggerRequest::default())
+            .await
+            .unwrap_err()
+            .code(),
+        anonymous
+            .configure(pb::ConfigureRequest::default())
+            .await
+            .unwrap_err()
+            .code(),
+    ];
+    assert!(
+        calls.iter().all(|&c| c == Code::Unauthenticated),
+        "{calls:?}"
+    );
+
+    let wrong = authorized(pb::GetStatsRequest::default(), "Bearer nope");
+    let err = anonymous.get_stats(wrong).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    assert!(
+        !err.message().contains("s3cret"),
+        "the token leaked: {err:?}"
+    );
+    let right = authorized(pb::GetStatsRequest::default(), "Bearer s3cret");
+    let stats = anonymous.get_stats(right).await.unwrap().into_inner();
+    assert_eq!(stats.method, "none");
+}
+
+fn authorized<T>(message: T, authorization: &str) -> tonic::Request<T> {
+    let mut request = tonic::Request::new(message);
+    request
+        .metadata_mut()
+        .insert("authorization", authorization.parse().unwrap());
+    request
+}
