@@ -77,6 +77,12 @@ enum Command {
         #[arg(long)]
         trigger: Option<String>,
     },
+    /// Print the default hyperparameters of an algorithm as TOML (a starting point for --config).
+    Defaults {
+        /// dqn or ppo.
+        #[arg(long, value_parser = ["dqn", "ppo"])]
+        algo: String,
+    },
     /// Serve the Learner gRPC service.
     Serve {
         /// Address to listen on.
@@ -182,6 +188,13 @@ fn main() -> anyhow::Result<()> {
             let mut session = rewire_learner::env::open(&endpoint, &env_id, episodes)?;
             let result = evaluate(session.as_mut(), &ckpt, &cfg)?;
             println!("{}", serde_json::to_string_pretty(&result)?);
+        }
+        Command::Defaults { algo } => {
+            let text = match AlgoConfig::load(&algo, None, &[])? {
+                AlgoConfig::Dqn(c) => toml::to_string(&c)?,
+                AlgoConfig::Ppo(c) => toml::to_string(&c)?,
+            };
+            print!("{text}");
         }
         Command::Serve { listen } => {
             let runtime = tokio::runtime::Runtime::new()?;

@@ -204,6 +204,22 @@ fn bad_configurations_give_clear_errors() {
 }
 
 #[test]
+fn default_configs_round_trip_through_toml() {
+    let path = std::env::temp_dir().join(format!("rewire-defaults-{}.toml", std::process::id()));
+    std::fs::write(&path, toml::to_string(&PpoConfig::default()).unwrap()).unwrap();
+    assert_eq!(
+        config::load::<PpoConfig>(Some(&path), &[]).unwrap(),
+        PpoConfig::default()
+    );
+    std::fs::write(&path, toml::to_string(&DqnConfig::default()).unwrap()).unwrap();
+    assert_eq!(
+        config::load::<DqnConfig>(Some(&path), &[]).unwrap(),
+        DqnConfig::default()
+    );
+    std::fs::remove_file(&path).ok();
+}
+
+#[test]
 fn wrong_action_space_is_refused() {
     let mut env = toy::make("Point-v0", 2).unwrap();
     assert!(dqn::train(env.as_mut(), &DqnConfig::default(), 10, 0, &mut NoObserver).is_err());
