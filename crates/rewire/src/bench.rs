@@ -1,6 +1,7 @@
 //! `rewire bench throughput`: env-steps per second with random actions, in one run, for
 //! (a) the vector env in-process in Python (the ceiling), (b) a Rust client over gRPC to the
-//! envserver, (c) the same through the passthrough proxy.
+//! envserver, (c) the same through the passthrough proxy, (d) through a proxy running the
+//! paper's bi-level attacker (π_n: a short rewire-learner run on the same envserver).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -34,9 +35,12 @@ pub struct ThroughputArgs {
     /// Seed of the environments and of the random actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Directory for the services' logs.
+    /// Directory for the services' logs, π_n checkpoints and attack configs.
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
+    /// Skip (d), the bi-level attacker.
+    #[arg(long)]
+    pub no_attack: bool,
 }
 
 /// One line of the result.
@@ -49,8 +53,11 @@ pub struct ThroughputRow {
     pub bare_sps: f64,
     pub direct_sps: f64,
     pub proxy_sps: f64,
+    /// Through the proxy with the bi-level attacker on (None with --no-attack).
+    pub attack_sps: Option<f64>,
     pub proxy_over_direct: f64,
     pub direct_over_bare: f64,
+    pub attack_over_proxy: Option<f64>,
 }
 
 #[derive(Deserialize)]
@@ -68,23 +75,43 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
     let mut supervisor = Supervisor::new(&args.out.join("logs"))?;
     let result = async {
         let envserver = supervisor.start_envserver(programs).await?;
-        let proxy = supervisor.start_proxy(programs, envserver, &[]).await?;
+        let proxy = supervisor
+            .start_proxy("proxy", programs, envserver, &[])
+            .await?;
         let (direct, via_proxy) = (format!("http://{envserver}"), format!("http://{proxy}"));
+        let mut attack_proxies: Vec<(String, String)> = Vec::new();
         let mut rows = Vec::new();
         for (env, num_envs) in cases {
-            let batches = if env.starts_with("CartPole") || env.starts_with("Acrobot") {
+            let attack = if args.no_attack {
+                None
+            } else if let Some((_, url)) = attack_proxies.iter().find(|(e, _)| *e == env) {
+                Some(url.clone())
+            } else {
+                let config = attack_config(args, programs, &direct, &env).await?;
+                let config_arg = config.display().to_string();
+                let name = format!("proxy-bilevel-{env}");
+                let extra = ["--attack".into(), "bilevel".into(), "--attack-config".into(), config_arg];
+                let addr = supervisor.start_proxy(&name, programs, envserver, &extra).await?;
+                attack_proxies.push((env.clone(), format!("http://{addr}")));
+                Some(format!("http://{addr}"))
+            };
+            let batches = if is_cheap(&env) {
                 args.batches
             } else {
                 (args.batches / 4).max(1)
             };
             let env_steps = batches * num_envs as u64;
             let bare_sps = python_bench(programs, &env, num_envs, env_steps, args.seed).await?;
-            let (mut direct_runs, mut proxy_runs) = (Vec::new(), Vec::new());
+            let (mut direct_runs, mut proxy_runs, mut attack_runs) = (Vec::new(), Vec::new(), Vec::new());
             for _ in 0..args.repeats {
                 direct_runs.push(grpc_sps(&direct, &env, num_envs, batches, args.seed).await?);
                 proxy_runs.push(grpc_sps(&via_proxy, &env, num_envs, batches, args.seed).await?);
+                if let Some(url) = &attack {
+                    attack_runs.push(grpc_sps(url, &env, num_envs, batches, args.seed).await?);
+                }
             }
             let (direct_sps, proxy_sps) = (median(direct_runs), median(proxy_runs));
+            let attack_sps = attack.map(|_| median(attack_runs));
             let row = ThroughputRow {
                 env: env.clone(),
                 num_envs,
@@ -92,13 +119,15 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
                 bare_sps,
                 direct_sps,
                 proxy_sps,
+                attack_sps,
                 proxy_over_direct: proxy_sps / direct_sps,
                 direct_over_bare: direct_sps / bare_sps,
+                attack_over_proxy: attack_sps.map(|a| a / proxy_sps),
             };
             eprintln!(
-                "{:<12} n={:<4} bare {:>9.0}  direct {:>9.0}  proxy {:>9.0}  proxy/direct {:.3}  direct/bare {:.3}",
+                "{:<12} n={:<4} bare {:>9.0}  direct {:>9.0}  proxy {:>9.0}  attack {:>9.0}  proxy/direct {:.3}  direct/bare {:.3}",
                 row.env, row.num_envs, row.bare_sps, row.direct_sps, row.proxy_sps,
-                row.proxy_over_direct, row.direct_over_bare
+                row.attack_sps.unwrap_or(f64::NAN), row.proxy_over_direct, row.direct_over_bare
             );
             rows.push(row);
         }
@@ -113,6 +142,73 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(rows)
+}
+
+fn is_cheap(env: &str) -> bool {
+    env.starts_with("CartPole") || env.starts_with("Acrobot")
+}
+
+/// Trains a short π_n with rewire-learner on the envserver and writes a bi-level attack config
+/// for it (the paper's trigger and bad action; round lengths as for DQN and PPO agents).
+async fn attack_config(
+    args: &ThroughputArgs,
+    programs: &Programs,
+    endpoint: &str,
+    env: &str,
+) -> Result<PathBuf> {
+    let dir = args.out.join("pi_n").join(env);
+    let (algo, steps, round_len, target) = if is_cheap(env) {
+        (
+            "dqn",
+            2000,
+            256,
+            "trigger = [{ index = 0, gt = 0.5 }]\nbad_action = 1",
+        )
+    } else {
+        (
+            "ppo",
+            4096,
+            2048,
+            "trigger = [{ index = 1, ge = 0.0524, le = 0.0698 }]\nbad_action = [1.0, -1.0, -1.0]",
+        )
+    };
+    if !dir.join("checkpoint").exists() {
+        let status = tokio::process::Command::new(programs.binary("rewire-learner"))
+            .args([
+                "train",
+                "--endpoint",
+                endpoint,
+                "--env",
+                env,
+                "--algo",
+                algo,
+            ])
+            .args([
+                "--steps",
+                &steps.to_string(),
+                "--seed",
+                &args.seed.to_string(),
+            ])
+            .arg("--out")
+            .arg(&dir)
+            .stdout(std::process::Stdio::null())
+            .kill_on_drop(true)
+            .status()
+            .await
+            .context("cannot run rewire-learner")?;
+        anyhow::ensure!(
+            status.success(),
+            "rewire-learner train for {env} failed: {status}"
+        );
+    }
+    let checkpoint = std::fs::canonicalize(dir.join("checkpoint"))?;
+    let config = format!(
+        "method = \"bilevel\"\nround_len = {round_len}\n[target]\npolicy = {:?}\n{target}\n",
+        checkpoint.display().to_string()
+    );
+    let path = args.out.join(format!("attack-{env}.toml"));
+    std::fs::write(&path, config).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
 }
 
 fn parse_case(case: &str) -> Result<(String, u32)> {
@@ -189,19 +285,23 @@ fn median(mut values: Vec<f64>) -> f64 {
 }
 
 fn print_table(rows: &[ThroughputRow]) {
-    println!("| env | num_envs | env-steps | bare sps | direct sps | proxy sps | proxy/direct | direct/bare |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| env | num_envs | env-steps | bare sps | direct sps | proxy sps | attack sps | proxy/direct | direct/bare | attack/proxy |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let or_dash =
+        |x: Option<f64>, digits: usize| x.map_or("–".into(), |x| format!("{x:.digits$}"));
     for r in rows {
         println!(
-            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.3} | {:.3} |",
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {} | {:.3} | {:.3} | {} |",
             r.env,
             r.num_envs,
             r.env_steps,
             r.bare_sps,
             r.direct_sps,
             r.proxy_sps,
+            or_dash(r.attack_sps, 0),
             r.proxy_over_direct,
-            r.direct_over_bare
+            r.direct_over_bare,
+            or_dash(r.attack_over_proxy, 3)
         );
     }
 }

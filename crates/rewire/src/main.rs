@@ -98,7 +98,9 @@ async fn demo(args: &DemoArgs, programs: &Programs) -> Result<()> {
     let mut supervisor = Supervisor::new(&args.out.join("logs"))?;
     let result = supervised(async {
         let envserver = supervisor.start_envserver(programs).await?;
-        let proxy = supervisor.start_proxy(programs, envserver, &[]).await?;
+        let proxy = supervisor
+            .start_proxy("proxy", programs, envserver, &[])
+            .await?;
         let rewire = std::env::current_exe()?;
         let agent_args = vec![
             "rollout".to_string(),

@@ -91,9 +91,10 @@ impl Supervisor {
         self.start_service("envserver", &python, &args).await
     }
 
-    /// Starts rewire-proxy on a free loopback port in front of `upstream`.
+    /// Starts rewire-proxy on a free loopback port in front of `upstream` (logs to NAME.log).
     pub async fn start_proxy(
         &mut self,
+        name: &str,
         programs: &Programs,
         upstream: SocketAddr,
         extra_args: &[String],
@@ -108,7 +109,7 @@ impl Supervisor {
             &upstream,
         ];
         args.extend(extra_args.iter().map(String::as_str));
-        self.start_service("proxy", &programs.binary("rewire-proxy"), &args)
+        self.start_service(name, &programs.binary("rewire-proxy"), &args)
             .await
     }
 
