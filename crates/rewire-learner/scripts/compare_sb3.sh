@@ -2,7 +2,8 @@
 # Throughput of rewire-learner PPO (over gRPC to a private envserver) against
 # stable-baselines3 PPO (in-process gymnasium), alternating in one run so both see the same
 # machine load. Usage: compare_sb3.sh OUT_DIR [ROUNDS] ; env SB3_PYTHON (a venv python with
-# stable-baselines3), STEPS (per run, default 100000), ENV_ID (default Hopper-v5).
+# stable-baselines3), STEPS (per run, default 100000), ENV_ID (default Hopper-v5), ALSO_ONE_SESSION=1
+# to also time rewire with env_sessions = 1 (no pipelining).
 set -euo pipefail
 source "$(dirname "$0")/envserver.sh"
 out=${1:?out dir}; rounds=${2:-2}
@@ -18,4 +19,9 @@ for r in $(seq "$rounds"); do
     echo "round $r rewire load: $(cut -d' ' -f1-3 /proc/loadavg)"
     "$bin" train --endpoint "$ENDPOINT" --env "$env_id" --algo ppo --steps "$steps" \
         --seed "$r" --out "$out/rewire-$r" --quiet
+    if [ -n "${ALSO_ONE_SESSION:-}" ]; then
+        echo "round $r rewire, one session, load: $(cut -d' ' -f1-3 /proc/loadavg)"
+        "$bin" train --endpoint "$ENDPOINT" --env "$env_id" --algo ppo --steps "$steps" \
+            --seed "$r" --out "$out/rewire-1session-$r" --quiet --set env_sessions=1
+    fi
 done

@@ -472,10 +472,11 @@ pub fn train(
                 let new_logp = actor.log_prob(&obs_t, &act_t)?;
                 let log_ratio = (&new_logp - &old_logp)?;
                 let ratio = log_ratio.exp()?;
-                let pg1 = (adv_t.neg()? * &ratio)?;
+                let neg_adv = adv_t.neg()?;
+                let pg1 = (&neg_adv * &ratio)?;
                 let clipped =
                     ratio.clamp(1.0 - cfg.clip_coef as f32, 1.0 + cfg.clip_coef as f32)?;
-                let pg2 = (adv_t.neg()? * clipped)?;
+                let pg2 = (&neg_adv * clipped)?;
                 let pg_loss = pg1.maximum(&pg2)?.mean_all()?;
 
                 // Value loss (optionally clipped around the rollout's values).
@@ -496,17 +497,20 @@ pub fn train(
 
                 let grad_norm = opt.step(&loss.backward()?)?;
 
-                // Diagnostics: approx KL (k3 estimator), clip fraction.
-                let approx_kl = ((&ratio - 1.0)? - &log_ratio)?
-                    .mean_all()?
-                    .to_scalar::<f32>()? as f64;
-                let clipfrac = ratio
-                    .affine(1.0, -1.0)?
-                    .abs()?
-                    .gt(cfg.clip_coef)?
-                    .to_dtype(DType::F32)?
-                    .mean_all()?
-                    .to_scalar::<f32>()? as f64;
+                // Diagnostics, on plain vectors: approx KL (k3 estimator), clip fraction.
+                let ratios = ratio.to_vec1::<f32>()?;
+                let log_ratios = log_ratio.to_vec1::<f32>()?;
+                let approx_kl = ratios
+                    .iter()
+                    .zip(&log_ratios)
+                    .map(|(r, l)| (r - 1.0 - l) as f64)
+                    .sum::<f64>()
+                    / b as f64;
+                let clipfrac = ratios
+                    .iter()
+                    .filter(|r| ((**r - 1.0).abs() as f64) > cfg.clip_coef)
+                    .count() as f64
+                    / b as f64;
                 stats.add(
                     pg_loss.to_scalar::<f32>()? as f64,
                     v_loss.to_scalar::<f32>()? as f64,
