@@ -6,6 +6,7 @@ VENV := .venv
 VENV_PY := $(abspath $(VENV))/bin/python
 CARGO ?= cargo
 export REWIRE_PYTHON := $(VENV_PY)
+export REWIRE_PROXY_BIN := $(abspath target/release/rewire-proxy)
 # Small candle MLPs run faster on one thread.
 export RAYON_NUM_THREADS ?= 1
 
