@@ -308,6 +308,26 @@ struct State {
 /// The bi-level attacker.
 pub struct Bilevel {
     cfg: BilevelConfig,
+    target: TargetPolicy,
+    obs_dim: usize,
+    act_dim: usize,
+    kind: Kind,
+    /// The hot path's copy of Δθ.
+    delta_plain: PlainMlp,
+    buf: Buffer,
+    /// The buffer the next round is recorded into when a job takes `buf` (returned by it).
+    spare: Buffer,
+    scratch: Vec<f32>,
+    stats: Stats,
+    /// Completed updates, warm-up included.
+    round: u64,
+    /// The networks and optimisers; `None` while a [`BilevelJob`] has them.
+    learner: Option<Box<Learner>>,
+}
+
+/// What the gradient steps need: moved into a [`BilevelJob`] for the duration of a round.
+struct Learner {
+    cfg: BilevelConfig,
     gamma: f64,
     target: TargetPolicy,
     obs_dim: usize,
@@ -317,15 +337,43 @@ pub struct Bilevel {
     q_vars: VarMap,
     delta_net: Mlp,
     q_net: Mlp,
-    delta_plain: PlainMlp,
     opt_delta: Opt,
     opt_q: Opt,
-    buf: Buffer,
-    scratch: Vec<f32>,
     rng: ChaCha8Rng,
-    stats: Stats,
-    /// Completed updates, warm-up included.
+}
+
+/// A bilevel round update off the hot path (see [`crate::RoundJob`]).
+struct BilevelJob {
+    learner: Box<Learner>,
+    buf: Buffer,
+    /// The round counter at `begin_update`.
     round: u64,
+}
+
+/// What a [`BilevelJob`] hands back.
+struct BilevelDone {
+    learner: Box<Learner>,
+    /// The round's buffer, emptied (reused for the round after next).
+    buf: Buffer,
+    /// The report and the new hot-path Δθ (`None` for an empty round).
+    result: Result<(RoundReport, Option<PlainMlp>)>,
+}
+
+impl crate::RoundJob for BilevelJob {
+    fn run(self: Box<Self>) -> crate::RoundDone {
+        let BilevelJob {
+            mut learner,
+            mut buf,
+            round,
+        } = *self;
+        let result = learner.learn(&buf, round);
+        buf.clear();
+        crate::RoundDone(Box::new(BilevelDone {
+            learner,
+            buf,
+            result,
+        }))
+    }
 }
 
 impl std::fmt::Debug for Bilevel {
@@ -334,8 +382,42 @@ impl std::fmt::Debug for Bilevel {
             .field("cfg", &self.cfg)
             .field("round", &self.round)
             .field("stats", &self.stats)
+            .field("update_in_flight", &self.learner.is_none())
             .finish_non_exhaustive()
     }
+}
+
+/// Whether round `round` is in the warm start.
+fn warming_up(cfg: &BilevelConfig, round: u64) -> bool {
+    round < cfg.warmup_rounds
+}
+
+/// ρ_k of the update of round `round`.
+fn rho_k(cfg: &BilevelConfig, round: u64) -> f64 {
+    if warming_up(cfg, round) {
+        return 0.0;
+    }
+    let j = round - cfg.warmup_rounds;
+    if cfg.rho_ramp_rounds == 0 || j >= cfg.rho_ramp_rounds {
+        cfg.rho
+    } else {
+        cfg.rho_start + (cfg.rho - cfg.rho_start) * j as f64 / cfg.rho_ramp_rounds as f64
+    }
+}
+
+/// The network input of (s, a): s (discrete) or [s, a scaled] (continuous).
+fn input(kind: &Kind, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
+    let mut x = obs.to_vec();
+    if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (kind, action) {
+        x.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+    }
+    x
+}
+
+fn in_flight(what: &str) -> Error {
+    Error::UpdateInFlight(format!(
+        "{what} needs the networks, which the round job has: finish_update first"
+    ))
 }
 
 fn init_net(
@@ -427,25 +509,34 @@ impl Bilevel {
         )?;
         let mut stats = Stats::new(Method::Bilevel.name());
         stats.warming_up = warm;
-        Ok(Bilevel {
+        let learner = Learner {
             cfg: cfg.clone(),
             gamma,
-            target,
+            target: target.clone(),
             obs_dim,
             act_dim,
-            kind,
+            kind: kind.clone(),
             delta_vars,
             q_vars,
             delta_net,
             q_net,
-            delta_plain,
             opt_delta,
             opt_q,
-            buf: Buffer::new(round_len, obs_dim, act_dim),
-            scratch: Vec::with_capacity(in_dim),
             rng,
+        };
+        Ok(Bilevel {
+            cfg: cfg.clone(),
+            target,
+            obs_dim,
+            act_dim,
+            kind,
+            delta_plain,
+            buf: Buffer::new(round_len, obs_dim, act_dim),
+            spare: Buffer::new(round_len, obs_dim, act_dim),
+            scratch: Vec::with_capacity(in_dim),
             stats,
             round: 0,
+            learner: Some(Box::new(learner)),
         })
     }
 
@@ -456,42 +547,26 @@ impl Bilevel {
 
     /// Whether the attacker is still in its warm start (no reward changed).
     pub fn warming_up(&self) -> bool {
-        self.round < self.cfg.warmup_rounds
+        warming_up(&self.cfg, self.round)
     }
 
     /// ρ_k of the next update.
     pub fn rho_k(&self) -> f64 {
-        let c = &self.cfg;
-        if self.warming_up() {
-            return 0.0;
-        }
-        let j = self.round - c.warmup_rounds;
-        if c.rho_ramp_rounds == 0 || j >= c.rho_ramp_rounds {
-            c.rho
-        } else {
-            c.rho_start + (c.rho - c.rho_start) * j as f64 / c.rho_ramp_rounds as f64
-        }
+        rho_k(&self.cfg, self.round)
     }
 
-    /// Q̄(s, a) of the current network (for inspection and tests).
+    /// Q̄(s, a) of the current network (for inspection and tests). Fails while a round job
+    /// is in flight.
     pub fn q_value(&self, obs: &[f32], action: ActionRef<'_>) -> Result<f64> {
         self.target.check_obs(obs, "observation")?;
         let idx = self.target.space().check(action)?;
-        let x = self.input(obs, action);
-        let x = Tensor::from_vec(x, (1, self.delta_net.in_dim()), &Device::Cpu)?;
-        let out = candle_core::Module::forward(&self.q_net, &x)?
+        let l = self.learner.as_ref().ok_or_else(|| in_flight("q_value"))?;
+        let x = input(&self.kind, obs, action);
+        let x = Tensor::from_vec(x, (1, l.delta_net.in_dim()), &Device::Cpu)?;
+        let out = candle_core::Module::forward(&l.q_net, &x)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         Ok(out[idx.unwrap_or(0)] as f64)
-    }
-
-    /// The network input of (s, a): s (discrete) or [s, a scaled] (continuous).
-    fn input(&self, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
-        let mut x = obs.to_vec();
-        if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (&self.kind, action) {
-            x.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
-        }
-        x
     }
 
     /// Δθ(s, a) on the plain snapshot: the hot path.
@@ -518,6 +593,16 @@ impl Bilevel {
         self.target.space().check(t.action)
     }
 
+    fn state(&self, learner: &Learner) -> State {
+        State {
+            round: self.round,
+            stats: self.stats.clone(),
+            rng: RngState::of(&learner.rng),
+        }
+    }
+}
+
+impl Learner {
     fn pi_index(&self, a: &Action) -> usize {
         match (&self.kind, a) {
             (Kind::Discrete { start, n }, Action::Discrete(v)) => {
@@ -590,22 +675,21 @@ impl Bilevel {
     }
 
     /// Prepares the buffer's transitions for the networks (evaluates π† once, batched).
-    fn round_data(&mut self) -> Result<RoundData> {
-        let n = self.buf.len;
+    fn round_data(&mut self, buf: &Buffer) -> Result<RoundData> {
+        let n = buf.len;
         let d = self.obs_dim;
         let dev = Device::Cpu;
-        let pi_s = self.target.actions(&self.buf.obs);
-        let pi_next = self.target.actions(&self.buf.next_obs);
-        let reward = self.buf.reward.clone();
-        let not_terminal: Vec<f32> = self
-            .buf
+        let pi_s = self.target.actions(&buf.obs);
+        let pi_next = self.target.actions(&buf.next_obs);
+        let reward = buf.reward.clone();
+        let not_terminal: Vec<f32> = buf
             .terminated
             .iter()
             .map(|t| if *t { 0.0 } else { 1.0 })
             .collect();
         match self.kind.clone() {
             Kind::Discrete { start, .. } => {
-                let a_idx_v: Vec<usize> = self.buf.action_idx.iter().map(|a| *a as usize).collect();
+                let a_idx_v: Vec<usize> = buf.action_idx.iter().map(|a| *a as usize).collect();
                 let pi_idx_v: Vec<usize> = pi_s.iter().map(|a| self.pi_index(a)).collect();
                 let pi_next_v: Vec<u32> = pi_next.iter().map(|a| self.pi_index(a) as u32).collect();
                 let matched = a_idx_v
@@ -616,9 +700,9 @@ impl Bilevel {
                             .matches(p.as_ref(), ActionRef::Discrete(*a as i64 + start))
                     })
                     .collect();
-                let s = Tensor::from_slice(&self.buf.obs, (n, d), &dev)?;
-                let sp = Tensor::from_slice(&self.buf.next_obs, (n, d), &dev)?;
-                let a = Tensor::from_slice(&self.buf.action_idx, n, &dev)?;
+                let s = Tensor::from_slice(&buf.obs, (n, d), &dev)?;
+                let sp = Tensor::from_slice(&buf.next_obs, (n, d), &dev)?;
+                let a = Tensor::from_slice(&buf.action_idx, n, &dev)?;
                 let pi: Vec<u32> = pi_idx_v.iter().map(|v| *v as u32).collect();
                 let pi = Tensor::from_vec(pi, n, &dev)?;
                 let pin = Tensor::from_vec(pi_next_v, n, &dev)?;
@@ -649,9 +733,7 @@ impl Bilevel {
                 let mut matched = Vec::with_capacity(n);
                 let mut alt_off = vec![0usize];
                 let mut alts = Vec::new();
-                let obs = std::mem::take(&mut self.buf.obs);
-                let next_obs = std::mem::take(&mut self.buf.next_obs);
-                let action = std::mem::take(&mut self.buf.action);
+                let (obs, next_obs, action) = (&buf.obs, &buf.next_obs, &buf.action);
                 for i in 0..n {
                     let s = &obs[i * d..(i + 1) * d];
                     let a = &action[i * m..(i + 1) * m];
@@ -680,9 +762,6 @@ impl Bilevel {
                     }
                     alt_off.push(x_alt.len() / in_dim);
                 }
-                self.buf.obs = obs;
-                self.buf.next_obs = next_obs;
-                self.buf.action = action;
                 let n_alt = x_alt.len() / in_dim;
                 Ok(RoundData {
                     n,
@@ -836,12 +915,55 @@ impl Bilevel {
         ))
     }
 
-    fn state(&self) -> State {
-        State {
-            round: self.round,
-            stats: self.stats.clone(),
-            rng: RngState::of(&self.rng),
+    /// The update of round `round` on `buf`'s transitions (eqs. 5–7, or TD evaluation in the
+    /// warm start): the report and the new hot-path Δθ.
+    fn learn(&mut self, buf: &Buffer, round: u64) -> Result<(RoundReport, Option<PlainMlp>)> {
+        if buf.len == 0 {
+            return Ok((
+                RoundReport {
+                    round,
+                    ..RoundReport::default()
+                },
+                None,
+            ));
         }
+        let warmup = warming_up(&self.cfg, round);
+        let rho = rho_k(&self.cfg, round);
+        let data = self.round_data(buf)?;
+        let epochs = if warmup {
+            self.cfg.warmup_epochs.max(1)
+        } else {
+            self.cfg.epochs
+        };
+        let mut last = (0.0, 0.0, 0.0, 0.0);
+        for e in 0..epochs {
+            let r = self.step(&data, rho, warmup)?;
+            if e == 0 {
+                last = r;
+            }
+        }
+        let plain = self.delta_net.snapshot()?;
+        let round = round + 1;
+        if warmup && !warming_up(&self.cfg, round) {
+            // The warm start is over: Q̄ switches from TD evaluation to eqs. 6–7 with step β.
+            self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
+        }
+        let mean_sq_delta = {
+            let (d_sa, ..) = self.forward(&data)?;
+            d_sa.sqr()?.mean_all()?.to_scalar::<f32>()? as f64
+        };
+        let report = RoundReport {
+            round,
+            transitions: data.n,
+            warmup,
+            rho_k: rho,
+            delta_loss: last.0,
+            q_loss: last.1,
+            penalty: last.2,
+            violated: last.3,
+            mean_sq_delta,
+        };
+        Ok((report, Some(plain)))
     }
 }
 
@@ -871,54 +993,55 @@ impl Attacker for Bilevel {
     }
 
     fn update(&mut self) -> Result<RoundReport> {
-        if self.buf.len == 0 {
-            return Ok(RoundReport {
-                round: self.round,
-                ..RoundReport::default()
-            });
-        }
-        let warmup = self.warming_up();
-        let rho = self.rho_k();
-        let data = self.round_data()?;
-        let epochs = if warmup {
-            self.cfg.warmup_epochs.max(1)
-        } else {
-            self.cfg.epochs
-        };
-        let mut last = (0.0, 0.0, 0.0, 0.0);
-        for e in 0..epochs {
-            let r = self.step(&data, rho, warmup)?;
-            if e == 0 {
-                last = r;
-            }
-        }
-        self.delta_plain = self.delta_net.snapshot()?;
-        self.round += 1;
-        if warmup && !self.warming_up() {
-            // The warm start is over: Q̄ switches from TD evaluation to eqs. 6–7 with step β.
-            self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
-        }
-        let mean_sq_delta = {
-            let (d_sa, ..) = self.forward(&data)?;
-            d_sa.sqr()?.mean_all()?.to_scalar::<f32>()? as f64
-        };
-        let report = RoundReport {
+        let job = self.begin_update()?;
+        let done = job.run();
+        self.finish_update(done)
+    }
+
+    fn begin_update(&mut self) -> Result<Box<dyn crate::RoundJob>> {
+        let learner = self
+            .learner
+            .take()
+            .ok_or_else(|| in_flight("begin_update"))?;
+        let next = std::mem::take(&mut self.spare);
+        let buf = std::mem::replace(&mut self.buf, next);
+        Ok(Box::new(BilevelJob {
+            learner,
+            buf,
             round: self.round,
-            transitions: data.n,
-            warmup,
-            rho_k: rho,
-            delta_loss: last.0,
-            q_loss: last.1,
-            penalty: last.2,
-            violated: last.3,
-            mean_sq_delta,
-        };
-        self.buf.clear();
-        self.stats.round = self.round;
-        self.stats.rho_k = rho;
-        self.stats.warming_up = self.warming_up();
-        self.stats.last_round = Some(report.clone());
+        }))
+    }
+
+    fn finish_update(&mut self, done: crate::RoundDone) -> Result<RoundReport> {
+        let done = done.0.downcast::<BilevelDone>().map_err(|_| {
+            Error::UpdateInFlight("finish_update got another attacker's job".into())
+        })?;
+        let BilevelDone {
+            learner,
+            buf,
+            result,
+        } = *done;
+        if self.learner.is_some() {
+            return Err(Error::UpdateInFlight(
+                "finish_update without a job in flight".into(),
+            ));
+        }
+        self.learner = Some(learner);
+        self.spare = buf;
+        let (report, plain) = result?;
+        if let Some(plain) = plain {
+            self.delta_plain = plain;
+            self.round = report.round;
+            self.stats.round = self.round;
+            self.stats.rho_k = report.rho_k;
+            self.stats.warming_up = self.warming_up();
+            self.stats.last_round = Some(report.clone());
+        }
         Ok(report)
+    }
+
+    fn update_in_flight(&self) -> bool {
+        self.learner.is_none()
     }
 
     fn delta(
@@ -933,7 +1056,7 @@ impl Attacker for Bilevel {
         if self.warming_up() {
             return Ok(0.0);
         }
-        let x = self.input(obs, action);
+        let x = input(&self.kind, obs, action);
         Ok(self.delta_plain.forward(&x)[idx.unwrap_or(0)] as f64)
     }
 
@@ -942,19 +1065,22 @@ impl Attacker for Bilevel {
     }
 
     fn snapshot(&self) -> Result<Vec<u8>> {
+        let l = self.learner.as_ref().ok_or_else(|| in_flight("snapshot"))?;
         let mut tensors = Vec::new();
-        for vars in [&self.delta_vars, &self.q_vars] {
+        for vars in [&l.delta_vars, &l.q_vars] {
             let data = vars.data().lock().expect("VarMap lock poisoned");
             for (name, var) in data.iter() {
                 tensors.push((name.clone(), var.as_tensor().copy()?));
             }
         }
-        snapshot::write(Method::Bilevel.name(), tensors, &self.state())
+        snapshot::write(Method::Bilevel.name(), tensors, &self.state(l))
     }
 
     fn restore(&mut self, bytes: &[u8]) -> Result<()> {
+        let warmup_lr = self.cfg.warmup_lr;
+        let l = self.learner.as_mut().ok_or_else(|| in_flight("restore"))?;
         let (tensors, state): (_, State) = snapshot::read(Method::Bilevel.name(), bytes)?;
-        for vars in [&self.delta_vars, &self.q_vars] {
+        for vars in [&l.delta_vars, &l.q_vars] {
             let data = vars.data().lock().expect("VarMap lock poisoned");
             for (name, var) in data.iter() {
                 let t = tensors
@@ -972,21 +1098,18 @@ impl Attacker for Bilevel {
                 var.set(&tensors[name].to_dtype(DType::F32)?)?;
             }
         }
+        l.rng = state.rng.rng()?;
+        let plain = l.delta_net.snapshot()?;
+        l.opt_delta = Opt::new(l.cfg.optimizer, l.delta_vars.all_vars(), l.cfg.alpha)?;
+        let lr = if warming_up(&l.cfg, state.round) {
+            warmup_lr
+        } else {
+            l.cfg.beta
+        };
+        l.opt_q = Opt::new(l.cfg.optimizer, l.q_vars.all_vars(), lr)?;
+        self.delta_plain = plain;
         self.round = state.round;
         self.stats = state.stats;
-        self.rng = state.rng.rng()?;
-        self.delta_plain = self.delta_net.snapshot()?;
-        self.opt_delta = Opt::new(
-            self.cfg.optimizer,
-            self.delta_vars.all_vars(),
-            self.cfg.alpha,
-        )?;
-        let lr = if self.warming_up() {
-            self.cfg.warmup_lr
-        } else {
-            self.cfg.beta
-        };
-        self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), lr)?;
         self.buf.clear();
         Ok(())
     }
@@ -1054,6 +1177,13 @@ mod tests {
         out
     }
 
+    impl Bilevel {
+        /// The learning state (no job in flight in these tests).
+        fn l(&mut self) -> &mut Learner {
+            self.learner.as_mut().expect("no job in flight")
+        }
+    }
+
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-5
     }
@@ -1073,9 +1203,9 @@ mod tests {
         };
         let mut b = two_state(&cfg);
         // Q̄ = [[1.0, 0.8], [2.0, 0.5]], Δθ = [[0.1, −0.2], [0.3, 0.4]] (rows: states).
-        set_table(&b.q_vars, QBAR_PREFIX, [[1.0, 0.8], [2.0, 0.5]]);
-        set_table(&b.delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
-        b.delta_plain = b.delta_net.snapshot().unwrap();
+        set_table(&b.l().q_vars, QBAR_PREFIX, [[1.0, 0.8], [2.0, 0.5]]);
+        set_table(&b.l().delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
+        b.delta_plain = b.l().delta_net.snapshot().unwrap();
         let transitions = [
             // (s0, 0, 0.5, s1): a = π†(s0).
             TransitionRef {
@@ -1115,8 +1245,9 @@ mod tests {
         for (got, want) in forwarded.iter().zip([0.6, 1.3, 0.4]) {
             assert!(close(*got, want), "{got} vs {want}");
         }
-        let data = b.round_data().unwrap();
-        let (d_sa, _, _, qv) = b.forward(&data).unwrap();
+        let l = b.learner.as_mut().unwrap();
+        let data = l.round_data(&b.buf).unwrap();
+        let (d_sa, _, _, qv) = l.forward(&data).unwrap();
         let t = terms(
             &qv,
             &d_sa.to_vec1::<f32>().unwrap(),
@@ -1206,8 +1337,8 @@ mod tests {
             ..BilevelConfig::default()
         };
         let mut b = two_state(&cfg);
-        set_table(&b.delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
-        b.delta_plain = b.delta_net.snapshot().unwrap();
+        set_table(&b.l().delta_vars, DELTA_PREFIX, [[0.1, -0.2], [0.3, 0.4]]);
+        b.delta_plain = b.l().delta_net.snapshot().unwrap();
         // One transition (s0, 1, r = 1, s1), non-terminal; Q̄ = 0, so the TD target is 1 and
         // the SGD step moves W[1,s0] and b[1] by 0.05·1 each: Q̄(s0, 1) = 0.1.
         let t = TransitionRef {
@@ -1292,7 +1423,7 @@ mod tests {
         let p = [1.0f32, -1.0, -1.0];
         let mut out = vec![];
         let mut b = mk(Alternatives::Factorised);
-        b.alternatives(&p, &mut out);
+        b.l().alternatives(&p, &mut out);
         assert_eq!(out.len(), 21);
         let bins = b.target.bins().unwrap().clone();
         for a in &out {
@@ -1302,11 +1433,11 @@ mod tests {
             assert_eq!(moved, 1);
         }
         let mut b = mk(Alternatives::Joint);
-        b.alternatives(&p, &mut out);
+        b.l().alternatives(&p, &mut out);
         assert_eq!(out.len(), 511);
         assert!(out.iter().all(|a| !bins.same_cell(a, &p)));
         let mut b = mk(Alternatives::Sampled(5));
-        b.alternatives(&p, &mut out);
+        b.l().alternatives(&p, &mut out);
         assert_eq!(out.len(), 5);
         assert!(out.iter().all(|a| !bins.same_cell(a, &p)));
     }

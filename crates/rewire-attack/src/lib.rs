@@ -34,6 +34,29 @@
 //!   `bilevel`: the gradient steps of eqs. 5–7 on the round's transitions, then a refresh of
 //!   the hot-path snapshot; a no-op for the baselines). If the caller never calls it, the
 //!   buffer keeps the latest `round_len` transitions and counts the overwritten ones.
+//! - **Per round, off the hot path**: `update` is the composition of three calls, which a
+//!   caller may spread over threads: [`Attacker::begin_update`] (cheap: moves the round buffer
+//!   and the learning state into a [`RoundJob`]), [`RoundJob::run`] (the gradient steps; the
+//!   job is `Send`, run it on any thread) and [`Attacker::finish_update`] (installs the new
+//!   hot-path snapshot and the statistics). See [Round jobs](#round-jobs).
+//!
+//! # Round jobs
+//!
+//! While a job is out (between `begin_update` and `finish_update`), the attacker keeps
+//! serving: [`Attacker::observe`] poisons with the Δ of the round before (the same Δ it used
+//! before `begin_update`, warm-up flag included) and records the next round's transitions
+//! into a fresh buffer; [`Attacker::delta`] and [`Attacker::stats`] answer as before the
+//! update. At most one job is in flight: `begin_update`, `update`, `snapshot` and `restore`
+//! refuse with [`Error::UpdateInFlight`] until the job's result was passed to
+//! `finish_update` (a caller that wants a snapshot waits for its job first). If the next round
+//! fills up before the job finished, the caller waits for the job (it may keep calling
+//! `observe`, which then overwrites the oldest transitions and counts them in
+//! [`Stats::dropped`], exactly as when `update` is never called). The job's computation
+//! depends only on the round's transitions and the attacker's state at `begin_update`, so the
+//! networks after `finish_update` are the same as after a synchronous `update` at the same
+//! point; what the caller's timing decides is only which of the next round's transitions are
+//! still poisoned with the older Δ. If a job fails, `finish_update` returns its error, the
+//! learning state is put back unchanged and the round's transitions are discarded.
 //! - **Whenever**: [`Attacker::stats`], [`Attacker::snapshot`] / [`Attacker::restore`]
 //!   (safetensors bytes), [`Attacker::delta`] (a pure Δ(s, a), used by
 //!   [`intensity::intensity`]).
@@ -151,8 +174,32 @@ pub trait Attacker: Send {
     }
 
     /// Per round: learn from the round's transitions and empty the buffer. Cheap no-op for
-    /// methods that do not learn.
+    /// methods that do not learn. For methods that learn, the same as
+    /// [`Attacker::begin_update`], [`RoundJob::run`] and [`Attacker::finish_update`] in a row.
     fn update(&mut self) -> Result<RoundReport>;
+
+    /// Starts a round update that runs off the hot path: takes the round's transitions (the
+    /// attacker records the next round's into a fresh buffer) and what the learning needs.
+    /// Cheap. Fails with [`Error::UpdateInFlight`] while another job is out. The default (for
+    /// methods that do not learn) runs [`Attacker::update`] now and returns a finished job.
+    fn begin_update(&mut self) -> Result<Box<dyn RoundJob>> {
+        let report = self.update()?;
+        Ok(Box::new(ReadyJob(report)))
+    }
+
+    /// Installs the result of this attacker's job (the new hot-path Δ, the round counter and
+    /// statistics) and returns the round's report, or the job's error.
+    fn finish_update(&mut self, done: RoundDone) -> Result<RoundReport> {
+        done.0
+            .downcast::<RoundReport>()
+            .map(|r| *r)
+            .map_err(|_| Error::UpdateInFlight("finish_update got another attacker's job".into()))
+    }
+
+    /// Whether a job from [`Attacker::begin_update`] has not been finished yet.
+    fn update_in_flight(&self) -> bool {
+        false
+    }
 
     /// Δ(s, a) as the attacker would poison it now, without recording anything. `reward` is
     /// the clean reward at (s, a) (only minmax's Δ depends on it). Random methods draw from
@@ -175,6 +222,32 @@ pub trait Attacker: Send {
     /// Restores a state written by [`Attacker::snapshot`] of an attacker built from the same
     /// config. Empties the round buffer.
     fn restore(&mut self, bytes: &[u8]) -> Result<()>;
+}
+
+/// A round update taken off the attacker by [`Attacker::begin_update`]: it owns the round's
+/// transitions and the learning state, so it runs on any thread without the attacker.
+pub trait RoundJob: Send {
+    /// Does the round's learning (for `bilevel`: the gradient steps; CPU-bound, blocking).
+    /// Pass the result to [`Attacker::finish_update`] of the attacker that made the job.
+    fn run(self: Box<Self>) -> RoundDone;
+}
+
+/// The result of a [`RoundJob`], opaque: only the attacker that made the job can install it.
+pub struct RoundDone(pub(crate) Box<dyn std::any::Any + Send>);
+
+impl std::fmt::Debug for RoundDone {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RoundDone(..)")
+    }
+}
+
+/// The job of a method that does not learn: the report is ready.
+struct ReadyJob(RoundReport);
+
+impl RoundJob for ReadyJob {
+    fn run(self: Box<Self>) -> RoundDone {
+        RoundDone(Box::new(self.0))
+    }
 }
 
 /// Builds the attacker `config.method` describes. `normal` is π_n (the caller loaded the
@@ -226,6 +299,9 @@ pub enum Error {
     /// Snapshot bytes are malformed or belong to a different attacker.
     #[error("snapshot: {0}")]
     Snapshot(String),
+    /// The call needs the learning state, which a round job has (see [Round jobs](crate#round-jobs)).
+    #[error("a round update is in flight: {0}")]
+    UpdateInFlight(String),
 }
 
 /// Result alias of this crate.
