@@ -61,6 +61,33 @@ for spec in "CartPole-v1 4 40" "Hopper-v5 2 8"; do
   checks=$((checks + 1))
 done
 
+# A poisoning proxy with an audit log: rows == transitions forwarded, the control CLI answers.
+cat >"$WORK/attack.toml" <<'TOML'
+method = "neighbourhood"
+[target]
+trigger = [{ index = 0, gt = 0.0 }]
+bad_action = 1
+[intensity]
+obs_low = [-2.4, -2.0, -0.21, -2.0]
+obs_high = [2.4, 2.0, 0.21, 2.0]
+samples = 1000
+TOML
+start attack-proxy "$BIN/rewire-proxy" --listen 127.0.0.1:0 --control-listen 127.0.0.1:0 \
+  --upstream "http://$ENVSERVER" --attack-config "$WORK/attack.toml" --audit-dir "$WORK/audit"
+ATTACK=$ADDR
+CONTROL=$(sed -n 's/.*control on //p' "$WORK/attack-proxy.out" | head -1)
+"$BIN/rewire" rollout --endpoint "http://$ATTACK" --env CartPole-v1 --num-envs 4 --episodes 20 \
+  --seed 7 >"$WORK/attacked.json"
+steps=$(sed -n 's/.*"env_steps":\([0-9]*\).*/\1/p' "$WORK/attacked.json")
+"$BIN/rewire" attack --control "http://$CONTROL" stats >"$WORK/stats.json"
+grep -q "\"transitions\": $steps," "$WORK/stats.json" || { cat "$WORK/stats.json"; fail "stats do not count $steps transitions"; }
+rows=$(( $(wc -l <"$WORK/audit/session-000000.csv") - 1 ))
+(( rows == steps )) || fail "audit log has $rows rows for $steps forwarded transitions"
+"$BIN/rewire" attack --control "http://$CONTROL" intensity >"$WORK/intensity.json"
+grep -q '"intensity_triggered": [0-9]' "$WORK/intensity.json" || { cat "$WORK/intensity.json"; fail "no intensity"; }
+checks=$((checks + 1))
+echo "ok: neighbourhood attack through the proxy: $steps transitions, $rows audit rows, $(tr -d ' \n' <"$WORK/intensity.json")"
+
 # The supervisor: a whole demo run, then an interrupted one; neither may leave a child behind.
 "$BIN/rewire" demo --out "$WORK/demo" --episodes 5 >"$WORK/demo.out" 2>&1 || { cat "$WORK/demo.out"; fail "rewire demo failed"; }
 grep -q '"episodes":5' "$WORK/demo.out" || { cat "$WORK/demo.out"; fail "rewire demo printed no summary"; }

@@ -4,6 +4,7 @@
 #![forbid(unsafe_code)]
 
 mod bench;
+mod control;
 mod rollout;
 mod supervisor;
 
@@ -32,6 +33,8 @@ enum Command {
     Demo(DemoArgs),
     /// Random-policy episodes against an Env endpoint; prints a JSON summary.
     Rollout(rollout::RolloutArgs),
+    /// Talk to a running proxy's Attack control service: stats, intensity, phase, snapshots.
+    Attack(control::ControlArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -73,6 +76,7 @@ async fn main() -> Result<()> {
             let summary = rollout::run(&args).await?;
             println!("{}", serde_json::to_string(&summary)?);
         }
+        Command::Attack(args) => control::run(&args).await?,
         Command::Bench(BenchCommand::Throughput(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
