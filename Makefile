@@ -36,7 +36,7 @@ cargo-test:
 	$(CARGO) test --release --workspace
 
 pytest: venv
-	$(VENV_PY) -m pytest -q envserver/tests
+	$(VENV_PY) -m pytest -q envserver/tests tests/test_docker.py
 
 integration: venv build
 	bash tests/integration.sh
