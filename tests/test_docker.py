@@ -214,10 +214,11 @@ def parse_invocation(argv: list[str], where: str) -> Invocation:
     return inv
 
 
-def shell_commands(script: str) -> list[tuple[list[str], list[str]]]:
-    """Simple commands of a shell script: (argv, redirection targets). Compose's `$$` is `$`."""
+def shell_commands(script: str) -> tuple[list[tuple[list[str], list[str]]], dict[str, list[str]]]:
+    """Simple commands of a shell script as (argv, redirection targets), and the values of each
+    `for NAME in VALUES` loop variable. Compose's `$$` is the shell's `$`."""
     script = script.replace("$$", "$")
-    out = []
+    out, loop_vars = [], {}
     for line in script.splitlines():
         lexer = shlex.shlex(line, posix=True, punctuation_chars=True)
         lexer.whitespace_split = True
@@ -232,6 +233,9 @@ def shell_commands(script: str) -> list[tuple[list[str], list[str]]]:
                         redirects.append(next(it, ""))
                     elif not argv and t in SHELL_WORDS:
                         if t == "for":
+                            rest = list(it)
+                            assert len(rest) >= 2 and rest[1] == "in", f"cannot read the loop {line!r}"
+                            loop_vars[rest[0]] = rest[2:]
                             break
                     else:
                         argv.append(t)
@@ -240,7 +244,7 @@ def shell_commands(script: str) -> list[tuple[list[str], list[str]]]:
                 segment = []
             else:
                 segment.append(token)
-    return out
+    return out, loop_vars
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,6 +321,7 @@ class Service:
     argv: list[str]
     invocations: list[Invocation]
     redirects: list[str]
+    loop_vars: dict[str, list[str]]
     health_argv: list[str] | None
     env: dict[str, str]
 
@@ -336,7 +341,7 @@ class Service:
     def mounts(self) -> list[tuple[str, str, bool]]:
         """(source, target, is_bind) of every volume entry."""
         out = []
-        for entry in self.spec.get("volumes", []):
+        for entry in self.spec.get("volumes") or []:
             assert isinstance(entry, str), f"{self.name}: use the short volume syntax SRC:DST[:MODE]"
             source, target = entry.split(":")[:2]
             out.append((source, target, source.startswith((".", "/"))))
@@ -358,16 +363,19 @@ def command_list(value, where: str) -> list[str]:
     return [str(v) for v in value]
 
 
-def resolve_invocations(argv: list[str], where: str) -> tuple[list[Invocation], list[str]]:
+def resolve_invocations(argv: list[str], where: str) -> tuple[list[Invocation], list[str], dict]:
+    """The invocations of a command (one, or those of an `sh -c` script), the script's
+    redirection targets and its loop variables."""
     if argv and Path(argv[0]).name in ("sh", "bash") and len(argv) >= 3 and re.fullmatch(r"-\w*c\w*", argv[1]):
         invocations, redirects = [], []
-        for sub, targets in shell_commands(argv[2]):
+        commands, loop_vars = shell_commands(argv[2])
+        for sub, targets in commands:
             redirects += targets
             if program_of(sub):
                 invocations.append(parse_invocation(sub, f"{where} (script: {' '.join(sub[:2])})"))
         assert invocations, f"{where}: the script runs none of {RUST_BINS} / {ENVSERVER}"
-        return invocations, redirects
-    return [parse_invocation(argv, where)], []
+        return invocations, redirects, loop_vars
+    return [parse_invocation(argv, where)], [], {}
 
 
 @functools.lru_cache(maxsize=1)
@@ -399,7 +407,7 @@ def services() -> dict[str, Service]:
             entry = image_entry
             cmd = command_list(spec["command"], where) if "command" in spec else image_cmd
         argv = entry + cmd
-        invocations, redirects = resolve_invocations(argv, where)
+        invocations, redirects, loop_vars = resolve_invocations(argv, where)
         health = spec.get("healthcheck")
         if health is not None:
             test = health["test"]
@@ -420,11 +428,13 @@ def services() -> dict[str, Service]:
             for word in shlex.split(args):
                 key, _, value = word.partition("=")
                 env[key] = value
-        environment = spec.get("environment", {})
+        environment = spec.get("environment") or {}
         if isinstance(environment, list):
             environment = dict(e.partition("=")[::2] for e in environment)
         env.update({k: str(v) for k, v in environment.items()})
-        out[name] = Service(name, spec, dockerfile, context, stages, argv, invocations, redirects, health_argv, env)
+        out[name] = Service(
+            name, spec, dockerfile, context, stages, argv, invocations, redirects, loop_vars, health_argv, env
+        )
     return out
 
 
@@ -496,7 +506,7 @@ def test_ports_expose_healthchecks_and_endpoints():
     for service in all_services.values():
         where = f"service {service.name}"
         ports = service.listen_ports()
-        expose = {int(str(p).split("/")[0]) for p in service.spec.get("expose", [])}
+        expose = {int(str(p).split("/")[0]) for p in service.spec.get("expose") or []}
         image_expose = {int(p.split("/")[0]) for args in service.runtime.all("EXPOSE") for p in args.split()}
         for flag, port in ports.items():
             assert port in expose, f"{where}: listens on {port} ({flag}) but does not expose it"
@@ -531,11 +541,11 @@ def test_ports_expose_healthchecks_and_endpoints():
                 assert port in listens.values(), f"{where}: {target} does not listen on {port} ({listens})"
                 control = {listens[f] for f in CONTROL_FLAGS if f in listens}
                 assert port not in control, f"{where}: {flag} points at {target}'s control port"
-                dep = service.spec.get("depends_on", {}).get(target, {})
+                dep = (service.spec.get("depends_on") or {}).get(target, {})
                 assert dep.get("condition") == "service_healthy", (
                     f"{where}: connects to {target} but does not depend on it being service_healthy"
                 )
-        for mapping in service.spec.get("ports", []):
+        for mapping in service.spec.get("ports") or []:
             published.append((service, str(mapping)))
     control_ports = {p for s in all_services.values() for f, p in s.listen_ports().items() if f in CONTROL_FLAGS}
     control_ports.add(50053)
@@ -555,7 +565,7 @@ def test_depends_on_and_network():
         where = f"service {service.name}"
         nets = service.spec.get("networks")
         assert nets and set(nets) <= set(networks), f"{where}: must be on the compose networks {list(networks)}"
-        depends = service.spec.get("depends_on", {})
+        depends = service.spec.get("depends_on") or {}
         assert isinstance(depends, dict), f"{where}: depends_on must use the long form with condition"
         for target, spec in depends.items():
             assert target in all_services, f"{where}: depends_on an unknown service {target}"
@@ -571,12 +581,26 @@ def test_depends_on_and_network():
 
 
 def produced_by(path: str) -> list[str]:
+    """The services whose output directory (--out, --audit-dir) holds `path`."""
     return [
         s.name
         for s in services().values()
         for inv in s.invocations
         for flag in OUTPUT_FLAGS
-        if inv.flags.get(flag) and (path == inv.flags[flag] or path.startswith(inv.flags[flag].rstrip("/") + "/"))
+        if inv.flags.get(flag) and (path + "/").startswith(inv.flags[flag].rstrip("/") + "/")
+    ]
+
+
+def expand(path: str, variables: dict[str, list[str]], where: str) -> list[str]:
+    """`path` with each shell variable replaced by each value of its `for` loop."""
+    m = re.search(r"\$\{?(\w+)\}?", path)
+    if not m:
+        return [path]
+    assert m.group(1) in variables, f"{where}: {path} uses ${m.group(1)}, set by no `for` loop"
+    return [
+        p
+        for value in variables[m.group(1)]
+        for p in expand(path[: m.start()] + value + path[m.end() :], variables, where)
     ]
 
 
@@ -585,7 +609,7 @@ def waits_for_completion(service: Service, producer: str) -> bool:
     seen, todo = set(), [service.name]
     while todo:
         current = todo.pop()
-        for target, spec in services()[current].spec.get("depends_on", {}).items():
+        for target, spec in (services()[current].spec.get("depends_on") or {}).items():
             if target == producer and spec.get("condition") == "service_completed_successfully":
                 return True
             if target not in seen:
@@ -619,7 +643,7 @@ def test_volumes_and_paths():
             else:
                 assert source in volumes, f"{where}: volume {source} is not declared"
         writes = [inv.flags[f] for inv in service.invocations for f in OUTPUT_FLAGS if inv.flags.get(f)]
-        for path in writes + service.redirects:
+        for path in [p for w in writes + service.redirects for p in expand(w, service.loop_vars, where)]:
             assert service.named_mount(path), f"{where}: writes {path} outside a named volume"
         reads = [inv.flags[f] for inv in service.invocations for f in INPUT_FLAGS if inv.flags.get(f)]
         config = attack_config(service)
@@ -627,11 +651,8 @@ def test_volumes_and_paths():
             policy = config[1].get("target", {}).get("policy")
             assert policy, f"{config[0]}: no target.policy"
             reads.append(policy)
-        for path in reads:
-            path = path.replace("$$", "$")
+        for path in [p for r in reads for p in expand(r, service.loop_vars, where)]:
             assert service.named_mount(path), f"{where}: reads {path} outside a named volume"
-            if "$" in path:  # a shell loop variable: every produced directory with the suffix
-                continue
             producers = produced_by(path)
             assert producers, f"{where}: no service writes {path}"
             assert any(waits_for_completion(service, p) for p in producers), (
