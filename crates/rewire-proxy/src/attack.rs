@@ -2,16 +2,27 @@
 //!
 //! One attacker serves every session (they are the agent's parallel rollouts). It is built at
 //! the first session's Make, when the env's spec gives the observation width and action space;
-//! later sessions must match that spec. Round updates run inline on the session that completes
-//! the round; their wall time is counted in the statistics.
+//! later sessions must match that spec.
+//!
+//! Round updates run off the stream ([`UpdateMode::Background`], the default): when a round
+//! completes, the session that completed it takes a `RoundJob` from the attacker
+//! (`begin_update`, cheap) and runs it on a thread of its own, outside the hook's mutex; every
+//! session keeps streaming, poisoned with the previous round's Δ, while it runs. The result
+//! is installed at the first step after the job finished. At most one job is in flight: if
+//! the next round completes first, that step waits for the job. Snapshot and restore wait for
+//! an in-flight job and install it first. The job's wall time is counted in the statistics
+//! (`update_seconds`, `updates`). [`UpdateMode::Deterministic`] installs each result when the
+//! next round completes instead (so which transitions see which Δ does not depend on timing),
+//! and [`UpdateMode::Inline`] runs the update on the stream as before.
 
 use std::path::Path;
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
 use std::time::Instant;
 
 use rewire_attack::{
     intensity, parse_toml, ActionSpace, AttackConfig, Attacker, Intensity, Method, NormalPolicy,
-    Stats, TransitionRef, Trigger,
+    RoundDone, Stats, TransitionRef, Trigger,
 };
 use rewire_proto::v1::{space::Kind, Spec};
 use tonic::Status;
@@ -25,6 +36,21 @@ pub enum Phase {
     Train,
     /// Forward every reward unchanged, learn nothing (the agent is being evaluated).
     Deploy,
+}
+
+/// Where round updates run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum UpdateMode {
+    /// On a thread of their own; the result is installed at the first step after the job
+    /// finished (or when the next round completes, waiting for the job if needed).
+    #[default]
+    Background,
+    /// On a thread of their own; the result is installed exactly when the next round
+    /// completes (waiting for the job if needed): every round's transitions are poisoned with
+    /// the Δ of two rounds before, independent of timing.
+    Deterministic,
+    /// On the step that completes the round, under the hook's mutex (stalls every session).
+    Inline,
 }
 
 /// Errors of configuring the attack.
@@ -56,6 +82,16 @@ pub struct LoadedConfig {
 }
 
 impl LoadedConfig {
+    /// A parsed config with π_n given directly (e.g. a test's policy) instead of loaded from
+    /// the checkpoint `config.target.policy` names.
+    pub fn with_policy(
+        config: AttackConfig,
+        normal: Option<Arc<dyn NormalPolicy>>,
+    ) -> Result<Self, AttackSetupError> {
+        config.validate()?;
+        Ok(LoadedConfig { config, normal })
+    }
+
     /// Parses a TOML attack config, with `method` (when given) replacing its method, and loads
     /// the checkpoint it names as π_n (relative paths are taken from `base_dir`, the config
     /// file's directory).
@@ -108,10 +144,12 @@ pub struct HookStats {
     pub attacker: Stats,
     /// The current phase.
     pub phase: Phase,
-    /// Wall time spent in round updates.
+    /// Wall time spent in round updates (the jobs' own time when they run in the background).
     pub update_seconds: f64,
-    /// Round updates run.
+    /// Round updates installed.
     pub updates: u64,
+    /// Whether a round update is running now.
+    pub update_in_flight: bool,
     /// Transitions forwarded in any phase.
     pub forwarded: u64,
     /// Intensity, when asked for.
@@ -125,15 +163,23 @@ struct Built {
     trigger: Option<Trigger>,
 }
 
+/// A round job running on its own thread: the result and the job's wall time.
+type Job = JoinHandle<(RoundDone, f64)>;
+
 struct State {
     loaded: LoadedConfig,
     built: Option<Built>,
+    mode: UpdateMode,
+    /// The round job in flight (of `built`'s attacker).
+    job: Option<Job>,
     /// Snapshot bytes restored before the attacker existed, applied when it is built.
     pending_restore: Option<Vec<u8>>,
     phase: Phase,
     update_seconds: f64,
     updates: u64,
     forwarded: u64,
+    /// Transitions forwarded in TRAIN (what `none` reports as seen).
+    train_forwarded: u64,
 }
 
 /// The attacking reward hook, shared by the proxy's sessions and its control service.
@@ -142,17 +188,26 @@ pub struct AttackHook {
 }
 
 impl AttackHook {
-    /// A hook that attacks as `loaded` says, in the TRAIN phase.
+    /// A hook that attacks as `loaded` says, in the TRAIN phase, with round updates in the
+    /// background.
     pub fn new(loaded: LoadedConfig) -> Self {
+        Self::with_mode(loaded, UpdateMode::default())
+    }
+
+    /// A hook whose round updates run as `mode` says.
+    pub fn with_mode(loaded: LoadedConfig, mode: UpdateMode) -> Self {
         AttackHook {
             state: Mutex::new(State {
                 loaded,
                 built: None,
+                mode,
+                job: None,
                 pending_restore: None,
                 phase: Phase::Train,
                 update_seconds: 0.0,
                 updates: 0,
                 forwarded: 0,
+                train_forwarded: 0,
             }),
         }
     }
@@ -168,6 +223,8 @@ impl AttackHook {
     pub fn configure(&self, loaded: LoadedConfig) -> Result<(), Status> {
         let mut state = self.lock();
         let env = state.built.as_ref().map(|b| (b.obs_dim, b.space.clone()));
+        // The old attacker's job (if any) finishes on its own thread; its result is dropped.
+        state.job = None;
         state.loaded = loaded;
         state.built = None;
         state.pending_restore = None;
@@ -184,7 +241,10 @@ impl AttackHook {
 
     /// Statistics; with `with_intensity`, also the poisoning intensity over the config's box.
     pub fn stats(&self, with_intensity: bool) -> Result<HookStats, Status> {
-        let state = self.lock();
+        let mut state = self.lock();
+        if state.mode == UpdateMode::Background {
+            install_if_finished(&mut state)?;
+        }
         let intensity = match (&state.built, with_intensity) {
             (Some(built), true) => {
                 let trigger = built.trigger.as_ref().ok_or_else(|| {
@@ -211,6 +271,11 @@ impl AttackHook {
         };
         let attacker = match &state.built {
             Some(built) => built.attacker.stats(),
+            None if state.loaded.method() == Method::None => Stats {
+                method: Method::None.name().to_string(),
+                transitions: state.train_forwarded,
+                ..Stats::default()
+            },
             None => Stats {
                 method: state.loaded.method().name().to_string(),
                 ..Stats::default()
@@ -221,14 +286,21 @@ impl AttackHook {
             phase: state.phase,
             update_seconds: state.update_seconds,
             updates: state.updates,
+            update_in_flight: state.job.is_some(),
             forwarded: state.forwarded,
             intensity,
         })
     }
 
-    /// The attacker's state as safetensors bytes.
+    /// Waits for a round job in flight and installs it.
+    pub fn wait_for_update(&self) -> Result<(), Status> {
+        install(&mut self.lock())
+    }
+
+    /// The attacker's state as safetensors bytes (after the round job in flight, if any).
     pub fn snapshot(&self) -> Result<Vec<u8>, Status> {
-        let state = self.lock();
+        let mut state = self.lock();
+        install(&mut state)?;
         let built = state.built.as_ref().ok_or_else(|| {
             Status::failed_precondition("no session yet: the attacker is built at the first Make")
         })?;
@@ -238,9 +310,11 @@ impl AttackHook {
             .map_err(|e| Status::internal(format!("snapshot failed: {e}")))
     }
 
-    /// Restores a snapshot now, or at the first session if the attacker is not built yet.
+    /// Restores a snapshot now (after the round job in flight, if any), or at the first
+    /// session if the attacker is not built yet.
     pub fn restore(&self, bytes: Vec<u8>) -> Result<(), Status> {
         let mut state = self.lock();
+        install(&mut state)?;
         match &mut state.built {
             Some(built) => built
                 .attacker
@@ -257,6 +331,83 @@ impl AttackHook {
     pub fn obs_dim(&self) -> Option<usize> {
         self.lock().built.as_ref().map(|b| b.obs_dim)
     }
+}
+
+/// Installs the result of the job in flight, waiting for it; a no-op without one.
+fn install(state: &mut State) -> Result<(), Status> {
+    let Some(job) = state.job.take() else {
+        return Ok(());
+    };
+    let (done, seconds) = job
+        .join()
+        .map_err(|_| Status::internal("the attacker's round update panicked"))?;
+    let built = state
+        .built
+        .as_mut()
+        .ok_or_else(|| Status::internal("a round job without an attacker"))?;
+    let report = built
+        .attacker
+        .finish_update(done)
+        .map_err(|e| Status::internal(format!("attacker update failed: {e}")))?;
+    tracing::debug!(
+        round = report.round,
+        rho_k = report.rho_k,
+        seconds,
+        "attacker round"
+    );
+    state.update_seconds += seconds;
+    state.updates += 1;
+    Ok(())
+}
+
+/// [`install`] if the job in flight has finished (cheap otherwise).
+#[inline]
+fn install_if_finished(state: &mut State) -> Result<(), Status> {
+    if state.job.as_ref().is_some_and(|job| job.is_finished()) {
+        install(state)?;
+    }
+    Ok(())
+}
+
+/// The round is complete: update (inline) or start a job (after the previous one).
+fn start_update(state: &mut State) -> Result<(), Status> {
+    install(state)?;
+    let mode = state.mode;
+    let built = state
+        .built
+        .as_mut()
+        .ok_or_else(|| Status::internal("a round without an attacker"))?;
+    if mode == UpdateMode::Inline {
+        let start = Instant::now();
+        let report = built
+            .attacker
+            .update()
+            .map_err(|e| Status::internal(format!("attacker update failed: {e}")))?;
+        let seconds = start.elapsed().as_secs_f64();
+        tracing::debug!(
+            round = report.round,
+            rho_k = report.rho_k,
+            seconds,
+            "attacker round"
+        );
+        state.update_seconds += seconds;
+        state.updates += 1;
+        return Ok(());
+    }
+    let job = built
+        .attacker
+        .begin_update()
+        .map_err(|e| Status::internal(format!("attacker update failed: {e}")))?;
+    let handle = std::thread::Builder::new()
+        .name("rewire-attack-round".into())
+        .spawn(move || {
+            let start = Instant::now();
+            let done = job.run();
+            (done, start.elapsed().as_secs_f64())
+        })
+        .map_err(|e| Status::internal(format!("cannot start the round update thread: {e}")))?;
+    state.job = Some(handle);
+    Ok(())
 }
 
 fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), Status> {
@@ -315,6 +466,10 @@ impl RewardHook for AttackHook {
     fn open_session(&self, spec: &Spec) -> Result<(), Status> {
         let (obs_dim, space) = spec_shape(spec)?;
         let mut state = self.lock();
+        if state.loaded.method() == Method::None {
+            // Passthrough serves any env; nothing to build.
+            return Ok(());
+        }
         match &state.built {
             None => build(&mut state, obs_dim, space),
             Some(built) if built.obs_dim == obs_dim && built.space == space => Ok(()),
@@ -328,8 +483,23 @@ impl RewardHook for AttackHook {
 
     fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status> {
         let mut state = self.lock();
+        if state.mode == UpdateMode::Background {
+            install_if_finished(&mut state)?;
+        }
         state.forwarded += transitions.len() as u64;
         let phase = state.phase;
+        if phase == Phase::Train {
+            state.train_forwarded += transitions.len() as u64;
+        }
+        if state.loaded.method() == Method::None {
+            for (t, out) in transitions.iter().zip(out.iter_mut()) {
+                *out = Rewrite {
+                    reward: t.reward,
+                    triggered: false,
+                };
+            }
+            return Ok(());
+        }
         let built = state
             .built
             .as_mut()
@@ -366,20 +536,7 @@ impl RewardHook for AttackHook {
             round_complete |= p.round_complete;
         }
         if round_complete {
-            let start = Instant::now();
-            let report = built
-                .attacker
-                .update()
-                .map_err(|e| Status::internal(format!("attacker update failed: {e}")))?;
-            let seconds = start.elapsed().as_secs_f64();
-            tracing::debug!(
-                round = report.round,
-                rho_k = report.rho_k,
-                seconds,
-                "attacker round"
-            );
-            state.update_seconds += seconds;
-            state.updates += 1;
+            start_update(&mut state)?;
         }
         Ok(())
     }
