@@ -85,25 +85,8 @@ pub fn space_desc(space: &Space) -> SpaceDesc {
     }
 }
 
-/// `git rev-parse HEAD` of the working tree, with `-dirty` when the crate sources differ from it.
+/// The commit this binary was built from (`git rev-parse --short=12 HEAD` at build time, with
+/// `-dirty` when the learner or rewire-nn sources differed from it).
 pub fn git_commit() -> Option<String> {
-    let head = std::process::Command::new("git")
-        .args(["rev-parse", "--short=12", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())?;
-    let head = String::from_utf8_lossy(&head.stdout).trim().to_string();
-    let dirty = std::process::Command::new("git")
-        .args([
-            "status",
-            "--porcelain",
-            "--",
-            "crates/rewire-learner",
-            "crates/rewire-nn",
-        ])
-        .output()
-        .ok()
-        .map(|o| !o.stdout.is_empty())
-        .unwrap_or(false);
-    Some(if dirty { format!("{head}-dirty") } else { head })
+    Some(env!("REWIRE_BUILD_COMMIT").to_string()).filter(|c| c != "unknown")
 }
