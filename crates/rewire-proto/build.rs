@@ -10,9 +10,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed={}", package_dir.display());
     let mut protos = Vec::new();
     for entry in std::fs::read_dir(&package_dir)? {
-        let name = entry?.file_name().into_string().map_err(|_| "non-UTF-8 file name")?;
+        let name = entry?
+            .file_name()
+            .into_string()
+            .map_err(|_| "non-UTF-8 file name")?;
         if name.ends_with(".proto") {
-            println!("cargo:rerun-if-changed={}", package_dir.join(&name).display());
+            println!(
+                "cargo:rerun-if-changed={}",
+                package_dir.join(&name).display()
+            );
             protos.push(format!("rewire/v1/{name}"));
         }
     }

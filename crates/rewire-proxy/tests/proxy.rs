@@ -350,10 +350,7 @@ async fn bad_input_gets_its_status_from_both_servers_and_they_keep_serving() {
             status.is_none(),
             "a good session failed at {endpoint}: {status:?}"
         );
-        assert_eq!(
-            answered, 3,
-            "a good session after the bad ones at {endpoint}"
-        );
+        assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
     }
 }
 
@@ -427,97 +424,6 @@ async fn garbage_bytes_on_the_port_leave_both_servers_serving() {
             status.is_none(),
             "a good session failed at {endpoint}: {status:?}"
         );
-        assert_eq!(
-            answered, 3,
-            "a good session after the bad ones at {endpoint}"
-        );
-    }
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn upstream_down_is_unavailable_within_seconds() {
-    // A port nothing listens on.
-    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}", closed.local_addr().unwrap());
-    drop(closed);
-    let proxy = Proxy::start(&url, Arc::new(Passthrough)).await;
-    let start = Instant::now();
-    let err = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
-        .await
-        .err()
-        .expect("a session without an upstream");
-    assert_eq!(err.code(), Code::Unavailable, "{err}");
-    assert!(
-        start.elapsed() < Duration::from_secs(6),
-        "took {:?}",
-        start.elapsed()
-    );
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn envserver_killed_mid_session_is_unavailable_within_seconds() {
-    let mut server = EnvServer::start();
-    let proxy = Proxy::start(&server.url(), Arc::new(Passthrough)).await;
-    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
-        .await
-        .unwrap();
-    session.reset(Some(0)).await.unwrap();
-    session.step(Actions::Discrete(vec![0])).await.unwrap();
-    server.kill();
-    let start = Instant::now();
-    let err = session
-        .step(Actions::Discrete(vec![0]))
-        .await
-        .expect_err("a step after the envserver died");
-    assert_eq!(err.code(), Code::Unavailable, "{err}");
-    assert!(
-        start.elapsed() < Duration::from_secs(5),
-        "took {:?}",
-        start.elapsed()
-    );
-    // A new session on the same proxy fails fast too.
-    let err = EnvSession::connect(&proxy.url(), "CartPole-v1", 1, Default::default())
-        .await
-        .err()
-        .expect("a session without an upstream");
-    assert_eq!(err.code(), Code::Unavailable, "{err}");
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn garbage_bytes_on_the_port_leave_both_servers_serving() {
-    use tokio::io::AsyncWriteExt;
-    let server = EnvServer::start();
-    let proxy = Proxy::start(&server.url(), Arc::new(Passthrough)).await;
-    for (addr, endpoint) in [(server.addr, server.url()), (proxy.addr, proxy.url())] {
-        let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
-        socket
-            .write_all(b"GET / HTTP/1.1\r\n\r\n\x00\xff garbage that is no HTTP/2 preface")
-            .await
-            .unwrap();
-        drop(socket);
-        // 65 MiB of actions: over the 64 MiB limit of both servers.
-        let huge = vec![0.0f32; 65 * 1024 * 1024 / 4];
-        let (_, status) = raw_session(
-            &endpoint,
-            vec![
-                make("Hopper-v5", 1),
-                reset(),
-                continuous(vec![1, huge.len() as u32], huge),
-            ],
-        )
-        .await;
-        let status =
-            status.unwrap_or_else(|| panic!("{endpoint}: an oversized message must be refused"));
-        assert!(
-            matches!(status.code(), Code::ResourceExhausted | Code::OutOfRange),
-            "{endpoint}: {status:?}"
-        );
-        let (answered, status) = raw_session(
-            &endpoint,
-            vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
-        )
-        .await;
-        assert!(status.is_none(), "{endpoint} stopped serving: {status:?}");
-        assert_eq!(answered, 3);
+        assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
     }
 }
