@@ -429,6 +429,7 @@ pub fn train(
 
         // 9. Optimise: epochs of shuffled minibatches.
         let update_start = Instant::now();
+        let update_cpu_start = process_cpu_seconds();
         let mut stats = LossStats::default();
         let mut mb_obs = Vec::with_capacity(minibatch * obs_dim);
         let mut mb_act = Vec::with_capacity(minibatch * act_dim);
@@ -533,6 +534,11 @@ pub fn train(
             )));
         }
         let update_s = update_start.elapsed().as_secs_f64();
+        // The env threads are idle during the update, so this is the update's own CPU time.
+        let update_cpu_s = match (update_cpu_start, process_cpu_seconds()) {
+            (Some(a), Some(b)) => b - a,
+            _ => f64::NAN,
+        };
 
         // 10. Log with CleanRL's names.
         let explained_var = explained_variance(&b_values, &returns);
@@ -557,6 +563,7 @@ pub fn train(
                 ("losses/grad_norm", stats.grad_norm / k),
                 ("losses/explained_variance", explained_var),
                 ("perf/rollout_s", rollout_s),
+                ("perf/update_cpu_s", update_cpu_s),
                 ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
                 ("perf/update_s", update_s),
             ],
