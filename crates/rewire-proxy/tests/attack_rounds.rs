@@ -225,3 +225,58 @@ fn snapshot_and_restore_wait_for_the_job_in_flight() {
     assert!(!after.update_in_flight);
     assert_eq!(after.attacker.round, stats.attacker.round);
 }
+
+/// The stall a round update causes on the stream, CartPole shapes (64-64, round 256, 8 envs),
+/// with 400 µs between steps (the env round trip, during which the proxy waits on I/O):
+/// `cargo test --release -p rewire-proxy --test attack_rounds -- --ignored --nocapture`.
+#[test]
+#[ignore = "timing; prints figures"]
+fn stall_per_step_inline_vs_background() {
+    let mut cfg = config();
+    cfg.round_len = 256;
+    cfg.bilevel.hidden = vec![64, 64];
+    let steps: Vec<Step> = (0..8).flat_map(|_| stream()).collect();
+    for mode in [
+        UpdateMode::Inline,
+        UpdateMode::Background,
+        UpdateMode::Inline,
+        UpdateMode::Background,
+    ] {
+        let h = AttackHook::with_mode(
+            LoadedConfig::with_policy(cfg.clone(), Some(normal())).unwrap(),
+            mode,
+        );
+        h.open_session(&spec()).unwrap();
+        let mut out = vec![
+            Rewrite {
+                reward: 0.0,
+                triggered: false
+            };
+            ENVS
+        ];
+        let mut lat = vec![];
+        let start = std::time::Instant::now();
+        for step in &steps {
+            let ts = transitions(step);
+            let t0 = std::time::Instant::now();
+            h.rewrite(&ts, &mut out).unwrap();
+            lat.push(t0.elapsed().as_secs_f64() * 1e6);
+            std::thread::sleep(std::time::Duration::from_micros(400));
+        }
+        let total = start.elapsed().as_secs_f64();
+        h.wait_for_update().unwrap();
+        let stats = h.stats(false).unwrap();
+        lat.sort_by(f64::total_cmp);
+        println!(
+            "{mode:?}: {} steps, {:.1} µs/step wall; rewrite median {:.1} µs, p99 {:.0}, max {:.0}; \
+             {} updates, {:.2} ms each",
+            steps.len(),
+            total * 1e6 / steps.len() as f64,
+            lat[lat.len() / 2],
+            lat[lat.len() * 99 / 100],
+            lat[lat.len() - 1],
+            stats.updates,
+            stats.update_seconds * 1e3 / stats.updates as f64,
+        );
+    }
+}
