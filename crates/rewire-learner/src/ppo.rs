@@ -30,14 +30,16 @@ use crate::{space_desc, LearnerError, Trained};
 
 /// PPO hyperparameters. Defaults: CleanRL / SB3 MuJoCo settings (lr 3e-4 annealed, 2048
 /// transitions per rollout, 10 epochs of 32 minibatches, γ 0.99, λ 0.95, clip 0.2, 64-64
-/// tanh, max grad norm 0.5), with 16 envs × 128 steps per rollout.
+/// tanh, max grad norm 0.5), with 16 envs × 128 steps per rollout in one env session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
     /// Env copies in all, split evenly over `env_sessions`. Default 16.
     pub num_envs: u32,
     /// Env sessions stepped alternately, so the env server steps one while the learner acts on
-    /// the other's observations (each on its own thread). 1 = plain lockstep. Default 2.
+    /// the other's observations (each on its own thread). Default 1 (plain lockstep): measured
+    /// on Hopper-v5 with the Python envserver, 2 sessions of 8 envs were 8–15 % slower than one
+    /// of 16 — the server's cost is per message, and there was no idle core to overlap with.
     pub env_sessions: u32,
     /// Steps per env per rollout (rollout = num_envs × num_steps transitions). Default 128.
     pub num_steps: u32,
@@ -95,7 +97,7 @@ impl Default for PpoConfig {
     fn default() -> Self {
         PpoConfig {
             num_envs: 16,
-            env_sessions: 2,
+            env_sessions: 1,
             num_steps: 128,
             learning_rate: 3e-4,
             anneal_lr: true,
