@@ -7,6 +7,9 @@ use clap::Parser;
 use rewire_attack::Method;
 use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// The rewire man-in-the-middle: serves the Env gRPC service to an agent and forwards it to an
 /// envserver, rewriting rewards on the way with a reward-poisoning attacker.
 #[derive(Debug, Parser)]
