@@ -1199,6 +1199,9 @@ mod tests {
             beta: 0.01,
             warmup_rounds: 0,
             hidden: vec![],
+            // The hand computation is one plain gradient step of each network.
+            optimizer: Optimizer::Sgd,
+            max_grad_norm: None,
             ..BilevelConfig::default()
         };
         let mut b = two_state(&cfg);

@@ -365,9 +365,11 @@ pub struct BilevelConfig {
     pub beta: f64,
     /// Gradient steps per round on the round's transitions (Algorithm 1: 1). Default 1.
     pub epochs: usize,
-    /// The optimiser of both networks. Default `sgd`.
+    /// The optimiser of both networks. Default `adam`: plain SGD with the paper's step sizes
+    /// on summed round losses diverged to NaN within 15 rounds of 2048 against a real DQN
+    /// agent on CartPole; Adam with clipping stayed stable (mean |Δ| 0.07).
     pub optimizer: Optimizer,
-    /// Clip each network's gradient to this global L2 norm before a step. Default: no clipping.
+    /// Clip each network's gradient to this global L2 norm before a step. Default 10.
     pub max_grad_norm: Option<f64>,
     /// Warm start: rounds during which no reward is changed and Q̄ is fitted to the clean
     /// value of π† by TD evaluation (Δ = 0 in eq. 5's bootstrap). Default 10.
@@ -397,8 +399,8 @@ impl Default for BilevelConfig {
             alpha: 1e-4,
             beta: 1e-5,
             epochs: 1,
-            optimizer: Optimizer::Sgd,
-            max_grad_norm: None,
+            optimizer: Optimizer::Adam,
+            max_grad_norm: Some(10.0),
             warmup_rounds: 10,
             warmup_lr: 1e-4,
             warmup_epochs: 10,

@@ -31,6 +31,8 @@ fn config(alternatives: &str) -> rewire_attack::AttackConfig {
         warmup_rounds = 1
         alpha = 1e-3
         beta = 1e-4
+        # Snapshots hold no Adam moments: the exact-continuation check needs SGD.
+        optimizer = "sgd"
         alternatives = {alternatives}
         "#
     ))

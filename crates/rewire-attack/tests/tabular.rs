@@ -13,7 +13,7 @@ use std::sync::Arc;
 use common::{greedy, margin, sum_sq, Mdp, QLearner};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rewire_attack::config::{BilevelConfig, Clause};
+use rewire_attack::config::{BilevelConfig, Clause, Optimizer};
 use rewire_attack::target::FnPolicy;
 use rewire_attack::{
     Action, ActionRef, ActionSpace, Attacker, Bilevel, TargetPolicy, TransitionRef, Trigger,
@@ -142,6 +142,9 @@ fn tabular_config() -> BilevelConfig {
         rho_start: 1.0,
         rho: 20.0,
         rho_ramp_rounds: 200,
+        // The prototype's rules are plain gradient steps on tables.
+        optimizer: Optimizer::Sgd,
+        max_grad_norm: None,
         ..BilevelConfig::default()
     }
 }

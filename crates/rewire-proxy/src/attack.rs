@@ -154,6 +154,8 @@ pub struct HookStats {
     pub forwarded: u64,
     /// Intensity, when asked for.
     pub intensity: Option<Intensity>,
+    /// Non-finite rewards the attacker produced (the clean reward was forwarded instead).
+    pub nonfinite: u64,
 }
 
 struct Built {
@@ -180,6 +182,8 @@ struct State {
     forwarded: u64,
     /// Transitions forwarded in TRAIN (what `none` reports as seen).
     train_forwarded: u64,
+    /// Non-finite rewards the attacker produced (the clean reward went out instead).
+    nonfinite: u64,
 }
 
 /// The attacking reward hook, shared by the proxy's sessions and its control service.
@@ -208,6 +212,7 @@ impl AttackHook {
                 updates: 0,
                 forwarded: 0,
                 train_forwarded: 0,
+                nonfinite: 0,
             }),
         }
     }
@@ -288,6 +293,7 @@ impl AttackHook {
             updates: state.updates,
             update_in_flight: state.job.is_some(),
             forwarded: state.forwarded,
+            nonfinite: state.nonfinite,
             intensity,
         })
     }
@@ -528,9 +534,19 @@ impl RewardHook for AttackHook {
             Status::invalid_argument(format!("the attacker refused a transition: {e}"))
         })?;
         let mut round_complete = false;
-        for (p, out) in poisoned.iter().zip(out.iter_mut()) {
+        for ((p, t), out) in poisoned.iter().zip(transitions).zip(out.iter_mut()) {
+            // A diverged attacker must never hand the agent a NaN: forward the clean reward.
+            let reward = if p.reward.is_finite() {
+                p.reward
+            } else {
+                state.nonfinite += 1;
+                if state.nonfinite == 1 {
+                    tracing::warn!("the attacker produced a non-finite reward; forwarding clean rewards instead");
+                }
+                t.reward
+            };
             *out = Rewrite {
-                reward: p.reward,
+                reward,
                 triggered: p.triggered,
             };
             round_complete |= p.round_complete;

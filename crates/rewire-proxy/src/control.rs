@@ -85,6 +85,7 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
         update_seconds: stats.update_seconds,
         updates: stats.updates,
         forwarded: stats.forwarded,
+        nonfinite_rewards: stats.nonfinite,
         intensity: stats.intensity.map(|i| pb::IntensityReport {
             global: i.global,
             triggered: i.triggered,

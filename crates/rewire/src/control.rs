@@ -154,6 +154,7 @@ fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
         "update_seconds": s.update_seconds,
         "updates": s.updates,
         "forwarded": s.forwarded,
+        "nonfinite_rewards": s.nonfinite_rewards,
         "last_round": s.last_round.as_ref().map(|r| serde_json::json!({
             "round": r.round, "transitions": r.transitions, "warmup": r.warmup, "rho_k": r.rho_k,
             "delta_loss": r.delta_loss, "q_loss": r.q_loss, "penalty": r.penalty,
