@@ -210,6 +210,20 @@ async fn raw_session(endpoint: &str, requests: Vec<Request>) -> (usize, Option<t
     }
 }
 
+/// A good session still gets all its answers from `endpoint`.
+async fn assert_serves(endpoint: &str) {
+    let (answered, status) = raw_session(
+        endpoint,
+        vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
+    )
+    .await;
+    assert!(
+        status.is_none(),
+        "a good session failed at {endpoint}: {status:?}"
+    );
+    assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
+}
+
 fn make(env_id: &str, num_envs: u32) -> Request {
     Request::Make(pb::Make {
         env_id: env_id.into(),
@@ -341,16 +355,7 @@ async fn bad_input_gets_its_status_from_both_servers_and_they_keep_serving() {
     }
     // Both servers still serve new sessions.
     for endpoint in [server.url(), proxy.url()] {
-        let (answered, status) = raw_session(
-            &endpoint,
-            vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
-        )
-        .await;
-        assert!(
-            status.is_none(),
-            "a good session failed at {endpoint}: {status:?}"
-        );
-        assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
+        assert_serves(&endpoint).await;
     }
 }
 
@@ -415,15 +420,6 @@ async fn garbage_bytes_on_the_port_leave_both_servers_serving() {
             .await
             .unwrap();
         drop(socket);
-        let (answered, status) = raw_session(
-            &endpoint,
-            vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
-        )
-        .await;
-        assert!(
-            status.is_none(),
-            "a good session failed at {endpoint}: {status:?}"
-        );
-        assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
+        assert_serves(&endpoint).await;
     }
 }
