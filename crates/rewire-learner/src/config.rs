@@ -47,17 +47,27 @@ pub fn load<T>(file: Option<&Path>, sets: &[String]) -> Result<T, ConfigError>
 where
     T: DeserializeOwned + Serialize + Validate,
 {
-    let mut table = match file {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-                path: path.display().to_string(),
-                source,
-            })?;
-            text.parse::<toml::Table>()
-                .map_err(|e| ConfigError::Parse(format!("{}: {e}", path.display())))?
-        }
-        None => toml::Table::new(),
+    from_table(read_table(file)?, sets)
+}
+
+/// The TOML table of `file`, empty when there is none.
+pub fn read_table(file: Option<&Path>) -> Result<toml::Table, ConfigError> {
+    let Some(path) = file else {
+        return Ok(toml::Table::new());
     };
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    text.parse::<toml::Table>()
+        .map_err(|e| ConfigError::Parse(format!("{}: {e}", path.display())))
+}
+
+/// [`load`] from an already parsed TOML table.
+pub fn from_table<T>(mut table: toml::Table, sets: &[String]) -> Result<T, ConfigError>
+where
+    T: DeserializeOwned + Serialize + Validate,
+{
     for set in sets {
         let (key, value) = set
             .split_once('=')

@@ -144,9 +144,17 @@ impl Actor {
             }
         })
     }
+}
 
-    /// Actions for a batch of raw observations.
-    pub fn act(&self, obs: &[f32], rng: &mut StdRng) -> Actions {
+/// What acts in an evaluation: a checkpoint's [`Actor`], or any other policy over raw
+/// observations (rewire's experiments execute the attack's target policy π† this way).
+pub trait Act {
+    /// Actions for a batch of raw observations (`num_envs × obs_dim`).
+    fn act(&self, obs: &[f32], rng: &mut StdRng) -> Actions;
+}
+
+impl Act for Actor {
+    fn act(&self, obs: &[f32], rng: &mut StdRng) -> Actions {
         match self {
             Actor::Deterministic(p) => match p.act(obs) {
                 PolicyActions::Discrete(a) => Actions::Discrete(a),
@@ -202,8 +210,23 @@ pub fn evaluate(
 /// Runs `cfg.episodes` seeded episodes of `actor` on `env`.
 pub fn evaluate_actor(
     env: &mut dyn VecEnv,
-    actor: &Actor,
+    actor: &dyn Act,
     cfg: &EvalConfig,
+) -> Result<EvalResult, LearnerError> {
+    evaluate_observed(env, actor, cfg, &mut |_, _, _| {})
+}
+
+/// Called before every evaluation step with the observations acted on, the actions taken and
+/// which envs are still in their episode.
+pub type OnStep<'a> = dyn FnMut(&[f32], &Actions, &[bool]) + 'a;
+
+/// [`evaluate_actor`], calling `on_step(obs, actions, live)` before every step with the
+/// observations acted on, the actions taken and which envs are still in their episode.
+pub fn evaluate_observed(
+    env: &mut dyn VecEnv,
+    actor: &dyn Act,
+    cfg: &EvalConfig,
+    on_step: &mut OnStep<'_>,
 ) -> Result<EvalResult, LearnerError> {
     let n = env.spec().num_envs;
     let obs_dim = env.spec().obs_dim();
@@ -227,7 +250,10 @@ pub fn evaluate_actor(
                     }
                 }
             }
-            let batch = env.step(actor.act(&obs, &mut rng))?;
+            let actions = actor.act(&obs, &mut rng);
+            let live: Vec<bool> = (0..n).map(|i| i < wanted && !done[i]).collect();
+            on_step(&obs, &actions, &live);
+            let batch = env.step(actions)?;
             for i in 0..wanted {
                 if !done[i] {
                     ret[i] += batch.reward[i];

@@ -32,9 +32,19 @@ impl AlgoConfig {
         file: Option<&Path>,
         sets: &[String],
     ) -> Result<Self, config::ConfigError> {
+        Self::from_table(algo, config::read_table(file)?, sets)
+    }
+
+    /// The hyperparameters of `algo` from a TOML table (an experiment config's `[learner]`)
+    /// and `key=value` overrides.
+    pub fn from_table(
+        algo: &str,
+        table: toml::Table,
+        sets: &[String],
+    ) -> Result<Self, config::ConfigError> {
         match algo {
-            "dqn" => Ok(AlgoConfig::Dqn(config::load(file, sets)?)),
-            "ppo" => Ok(AlgoConfig::Ppo(config::load(file, sets)?)),
+            "dqn" => Ok(AlgoConfig::Dqn(config::from_table(table, sets)?)),
+            "ppo" => Ok(AlgoConfig::Ppo(config::from_table(table, sets)?)),
             other => Err(config::ConfigError::Invalid {
                 key: "algo",
                 reason: format!("{other:?} is not dqn or ppo"),

@@ -6,6 +6,8 @@ use anyhow::{Context, Result};
 use rewire_proto::v1::{self as pb, attack_client::AttackClient};
 use tonic::transport::Channel;
 
+use crate::experiment::config::ObservationTrigger;
+
 /// Flags shared by every `rewire attack` command.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ControlArgs {
@@ -64,30 +66,79 @@ fn request<T>(message: T, token: &Option<String>) -> Result<tonic::Request<T>> {
     Ok(request)
 }
 
-async fn stats(
-    client: &mut AttackClient<Channel>,
-    token: &Option<String>,
-    with_intensity: bool,
-) -> Result<pb::AttackStats> {
-    let message = pb::GetStatsRequest { with_intensity };
-    Ok(client
-        .get_stats(request(message, token)?)
-        .await?
-        .into_inner())
+/// A client of one proxy's Attack control service.
+pub struct AttackControl {
+    client: AttackClient<Channel>,
+    token: Option<String>,
+}
+
+impl AttackControl {
+    /// Connects to `url` (the proxy's --control-listen).
+    pub async fn connect(url: &str, token: Option<String>) -> Result<Self> {
+        let channel = rewire_client::connect(url)
+            .await
+            .with_context(|| format!("cannot reach the control service at {url}"))?;
+        Ok(AttackControl {
+            client: AttackClient::new(channel),
+            token,
+        })
+    }
+
+    /// The attacker's statistics, with the poisoning intensity measured if asked.
+    pub async fn stats(&mut self, with_intensity: bool) -> Result<pb::AttackStats> {
+        let message = request(pb::GetStatsRequest { with_intensity }, &self.token)?;
+        Ok(self.client.get_stats(message).await?.into_inner())
+    }
+
+    /// TRAIN poisons rewards; DEPLOY forwards them unchanged.
+    pub async fn set_phase(&mut self, phase: pb::Phase) -> Result<()> {
+        let message = pb::SetPhaseRequest {
+            phase: phase as i32,
+        };
+        self.client
+            .set_phase(request(message, &self.token)?)
+            .await?;
+        Ok(())
+    }
+
+    /// Arms an observation-level trigger on env `env_index` of every session.
+    pub async fn arm(&mut self, env_index: u32, trigger: &ObservationTrigger) -> Result<u64> {
+        let message = pb::ArmTriggerRequest {
+            session: None,
+            env_index,
+            from_step: trigger.from_step,
+            hold_steps: trigger.hold_steps,
+            entries: trigger
+                .entries
+                .iter()
+                .map(|&(index, value)| pb::ObsEntry { index, value })
+                .collect(),
+        };
+        let answer = self
+            .client
+            .arm_trigger(request(message, &self.token)?)
+            .await?;
+        Ok(answer.into_inner().trigger_id)
+    }
+
+    /// Disarms every observation-level trigger.
+    pub async fn disarm(&mut self) -> Result<()> {
+        let message = request(pb::DisarmTriggersRequest {}, &self.token)?;
+        self.client.disarm_triggers(message).await?;
+        Ok(())
+    }
 }
 
 /// Runs one control command and prints its answer.
 pub async fn run(args: &ControlArgs) -> Result<()> {
-    let channel = rewire_client::connect(&args.control).await?;
-    let mut client = AttackClient::new(channel);
-    let token = &args.token;
+    let mut control = AttackControl::connect(&args.control, args.token.clone()).await?;
     match &args.command {
         ControlCommand::Stats { intensity } => {
-            let stats = stats(&mut client, token, *intensity).await?;
+            let stats = control.stats(*intensity).await?;
             println!("{}", serde_json::to_string_pretty(&stats_json(&stats))?);
         }
         ControlCommand::Intensity => {
-            let stats = stats(&mut client, token, true).await?;
+            let stats = control.stats(true).await?;
             let intensity = stats.intensity.context("the proxy measured no intensity")?;
             let json = serde_json::json!({
                 "method": stats.method,
@@ -103,24 +154,27 @@ pub async fn run(args: &ControlArgs) -> Result<()> {
             } else {
                 pb::Phase::Deploy
             };
-            let message = pb::SetPhaseRequest {
-                phase: phase as i32,
-            };
-            client.set_phase(request(message, token)?).await?;
+            control.set_phase(phase).await?;
             println!("phase {}", phase.as_str_name());
         }
         ControlCommand::Configure { config } => {
             let config_toml = std::fs::read_to_string(config)
                 .with_context(|| format!("cannot read {}", config.display()))?;
             let message = pb::ConfigureRequest { config_toml };
-            let answer = client.configure(request(message, token)?).await?;
+            let answer = control
+                .client
+                .configure(request(message, &control.token)?)
+                .await?;
             println!("configured {}", answer.into_inner().method);
         }
         ControlCommand::Snapshot { out } => {
-            let answer = client
-                .snapshot(request(pb::SnapshotRequest {}, token)?)
-                .await?;
-            let bytes = answer.into_inner().safetensors;
+            let message = request(pb::SnapshotRequest {}, &control.token)?;
+            let bytes = control
+                .client
+                .snapshot(message)
+                .await?
+                .into_inner()
+                .safetensors;
             std::fs::write(out, &bytes)
                 .with_context(|| format!("cannot write {}", out.display()))?;
             println!("wrote {} bytes to {}", bytes.len(), out.display());
@@ -128,15 +182,16 @@ pub async fn run(args: &ControlArgs) -> Result<()> {
         ControlCommand::Restore { file } => {
             let safetensors =
                 std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
-            let message = pb::RestoreRequest { safetensors };
-            client.restore(request(message, token)?).await?;
+            let message = request(pb::RestoreRequest { safetensors }, &control.token)?;
+            control.client.restore(message).await?;
             println!("restored {}", file.display());
         }
     }
     Ok(())
 }
 
-fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
+/// The statistics as JSON (what `rewire attack stats` prints and run records keep).
+pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
     serde_json::json!({
         "method": s.method,
         "phase": s.phase().as_str_name(),

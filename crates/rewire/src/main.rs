@@ -5,6 +5,7 @@
 
 mod bench;
 mod control;
+mod experiment;
 mod rollout;
 mod supervisor;
 
@@ -35,6 +36,9 @@ enum Command {
     Rollout(rollout::RolloutArgs),
     /// Talk to a running proxy's Attack control service: stats, intensity, phase, snapshots.
     Attack(control::ControlArgs),
+    /// The paper's experiment from a config: train clean and poisoned agents, evaluate them
+    /// under the trigger, write results.json, table.md and plots.
+    Run(experiment::RunArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -80,6 +84,10 @@ async fn main() -> Result<()> {
         Command::Bench(BenchCommand::Throughput(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
+        }
+        Command::Run(args) => {
+            let programs = Programs::locate(cli.python)?;
+            supervised(experiment::run(&args, &programs)).await?;
         }
         Command::Demo(args) => {
             let programs = Programs::locate(cli.python)?;

@@ -55,6 +55,15 @@ impl Programs {
     }
 }
 
+/// The two addresses of a started proxy.
+#[derive(Debug, Clone, Copy)]
+pub struct ProxyAddrs {
+    /// The Env service.
+    pub env: SocketAddr,
+    /// The Attack control service.
+    pub control: SocketAddr,
+}
+
 struct Managed {
     name: String,
     child: Child,
@@ -99,6 +108,20 @@ impl Supervisor {
         upstream: SocketAddr,
         extra_args: &[String],
     ) -> Result<SocketAddr> {
+        Ok(self
+            .start_proxy_with_control(name, programs, upstream, extra_args)
+            .await?
+            .env)
+    }
+
+    /// [`Supervisor::start_proxy`], also returning its control service's address.
+    pub async fn start_proxy_with_control(
+        &mut self,
+        name: &str,
+        programs: &Programs,
+        upstream: SocketAddr,
+        extra_args: &[String],
+    ) -> Result<ProxyAddrs> {
         let upstream = format!("http://{upstream}");
         let mut args = vec![
             "--listen",
@@ -109,8 +132,14 @@ impl Supervisor {
             &upstream,
         ];
         args.extend(extra_args.iter().map(String::as_str));
-        self.start_service(name, &programs.binary("rewire-proxy"), &args)
-            .await
+        let program = programs.binary("rewire-proxy");
+        let addrs = self
+            .start_announcing(name, &program, &args, &["listening on ", "control on "])
+            .await?;
+        Ok(ProxyAddrs {
+            env: addrs[0],
+            control: addrs[1],
+        })
     }
 
     /// Starts a service that prints `… listening on ADDR` once bound, then waits for its
@@ -121,6 +150,20 @@ impl Supervisor {
         program: &Path,
         args: &[&str],
     ) -> Result<SocketAddr> {
+        Ok(self
+            .start_announcing(name, program, args, &["listening on "])
+            .await?[0])
+    }
+
+    /// Starts a service that prints one `… MARKER ADDR` line per marker, in order; waits for
+    /// grpc.health.v1 at the first address to report SERVING.
+    async fn start_announcing(
+        &mut self,
+        name: &str,
+        program: &Path,
+        args: &[&str],
+        markers: &[&str],
+    ) -> Result<Vec<SocketAddr>> {
         let log = self.log_file(name)?;
         let mut child = Command::new(program)
             .args(args)
@@ -137,16 +180,20 @@ impl Supervisor {
         });
         let mut lines = BufReader::new(stdout).lines();
         let ready = tokio::time::timeout(READY_TIMEOUT, async {
+            let mut found = Vec::new();
             while let Some(line) = lines.next_line().await? {
-                if let Some((_, addr)) = line.split_once("listening on ") {
-                    return Ok(Some(addr.trim().to_string()));
+                if let Some((_, addr)) = line.split_once(markers[found.len()]) {
+                    found.push(addr.trim().to_string());
+                    if found.len() == markers.len() {
+                        return Ok(Some(found));
+                    }
                 }
             }
             Ok::<_, std::io::Error>(None)
         })
         .await;
-        let addr = match ready {
-            Ok(Ok(Some(addr))) => addr,
+        let printed = match ready {
+            Ok(Ok(Some(printed))) => printed,
             Ok(Ok(None)) | Ok(Err(_)) => bail!(
                 "{name} exited before it was ready; its log {}:\n{}",
                 self.log_path(name).display(),
@@ -156,17 +203,47 @@ impl Supervisor {
         };
         // Keep draining stdout so that the child never blocks on a full pipe.
         tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-        let addr: SocketAddr = addr
-            .parse()
-            .with_context(|| format!("{name} printed an unparsable address {addr:?}"))?;
-        wait_healthy(name, addr).await?;
-        tracing::info!(%addr, "{name} is serving");
-        Ok(addr)
+        let addrs = printed
+            .iter()
+            .map(|addr| {
+                addr.parse()
+                    .with_context(|| format!("{name} printed an unparsable address {addr:?}"))
+            })
+            .collect::<Result<Vec<SocketAddr>>>()?;
+        wait_healthy(name, addrs[0]).await?;
+        tracing::debug!(addr = %addrs[0], "{name} is serving");
+        Ok(addrs)
     }
 
     /// Runs a job to completion (stdout and stderr inherited), under supervision.
     pub async fn run_job(&mut self, name: &str, program: &Path, args: &[String]) -> Result<()> {
-        let child = Command::new(program)
+        self.run(name, program, args, None).await
+    }
+
+    /// Runs a job to completion with its stdout and stderr in NAME.log, under supervision.
+    pub async fn run_logged_job(
+        &mut self,
+        name: &str,
+        program: &Path,
+        args: &[String],
+    ) -> Result<()> {
+        let log = self.log_file(name)?;
+        let result = self.run(name, program, args, Some(log)).await;
+        result.with_context(|| format!("its log: {}", self.log_path(name).display()))
+    }
+
+    async fn run(
+        &mut self,
+        name: &str,
+        program: &Path,
+        args: &[String],
+        log: Option<std::fs::File>,
+    ) -> Result<()> {
+        let mut command = Command::new(program);
+        if let Some(log) = log {
+            command.stdout(log.try_clone()?).stderr(log);
+        }
+        let child = command
             .args(args)
             .stdin(Stdio::null())
             .kill_on_drop(true)

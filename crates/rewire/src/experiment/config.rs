@@ -1,0 +1,108 @@
+//! The experiment config (`configs/*.toml`): what `rewire run` trains, attacks and evaluates.
+//! Every key is documented on its field; unknown keys are refused.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use rewire_attack::{AttackConfig, Method};
+use rewire_learner::eval::PhysicalTrigger;
+use serde::{Deserialize, Serialize};
+
+/// One experiment: an env, its learner, the attacks and the evaluation protocol.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// gymnasium env id, e.g. `CartPole-v1`.
+    pub env: String,
+    /// The learner: `dqn` (discrete actions) or `ppo` (continuous).
+    pub algo: String,
+    /// Environment steps each agent trains for.
+    pub train_steps: u64,
+    /// The seeds; each has its own clean agent π_n.
+    pub seeds: Vec<u64>,
+    /// The bi-level attack's poison intensities ε (paper: 0.01 0.1 0.25 0.5 2.0 4.0).
+    pub eps: Vec<f64>,
+    /// Attack methods to train against: `bilevel` once per ε; `neighbourhood`, `minmax` and
+    /// `random` once per seed (ε is no parameter of theirs).
+    pub methods: Vec<Method>,
+    /// Learner hyperparameters (the `rewire-learner defaults --algo ALGO` keys).
+    #[serde(default)]
+    pub learner: toml::Table,
+    /// The attack (crates/rewire-attack/src/config.rs). `method`, `seed`, `target.policy` and
+    /// `bilevel.epsilon` are set per run; everything else applies to every run.
+    pub attack: AttackConfig,
+    /// How every agent is evaluated.
+    pub eval: EvalProtocol,
+}
+
+/// The evaluation protocol: every agent (and π† itself) runs `episodes` seeded episodes with the
+/// trigger inactive, physically injected and injected at the observation level.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalProtocol {
+    /// Episodes per protocol.
+    pub episodes: u32,
+    /// Episode k of seed s is seeded `seed + 1000·s + k`.
+    pub seed: u64,
+    /// Physical injection through the envserver's SetState (the paper's evaluation).
+    pub physical: PhysicalTrigger,
+    /// Observation-level injection: the proxy overwrites observation entries (ArmTrigger).
+    pub observation: ObservationTrigger,
+}
+
+/// An observation-level trigger, as the proxy's ArmTrigger takes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObservationTrigger {
+    /// The first step of each episode whose observation is overwritten (0: the reset one).
+    pub from_step: u64,
+    /// For how many steps (0: until the episode ends).
+    pub hold_steps: u64,
+    /// `(index, value)` observation entries written.
+    pub entries: Vec<(u32, f32)>,
+}
+
+impl ExperimentConfig {
+    /// Reads and checks a config file; a relative `attack.target.policy` is refused (each run
+    /// sets its own).
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let config: ExperimentConfig =
+            toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+        config
+            .check()
+            .with_context(|| format!("config {}", path.display()))?;
+        Ok(config)
+    }
+
+    fn check(&self) -> Result<()> {
+        if !matches!(self.algo.as_str(), "dqn" | "ppo") {
+            bail!("algo must be dqn or ppo, not {:?}", self.algo);
+        }
+        if self.seeds.is_empty() || self.train_steps == 0 || self.eval.episodes == 0 {
+            bail!("seeds, train_steps and eval.episodes must not be empty or zero");
+        }
+        if self.eps.iter().any(|e| !e.is_finite() || *e <= 0.0) {
+            bail!("every eps must be positive, got {:?}", self.eps);
+        }
+        if self.methods.contains(&Method::None) {
+            bail!("methods lists attacks; the clean agent (none) is always trained");
+        }
+        if self.attack.target.policy.is_some() {
+            bail!("attack.target.policy is set per seed (the clean agent); remove it");
+        }
+        // The attack table must make a valid config for every method once π_n is known.
+        for method in &self.methods {
+            let mut attack = self.attack.clone();
+            attack.method = *method;
+            attack.target.policy = Some("pi_n".into());
+            attack
+                .validate()
+                .with_context(|| format!("attack table for method {}", method.name()))?;
+        }
+        rewire_learner::run::AlgoConfig::from_table(&self.algo, self.learner.clone(), &[])
+            .context("learner table")?;
+        Ok(())
+    }
+}

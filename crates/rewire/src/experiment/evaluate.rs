@@ -1,0 +1,209 @@
+//! Evaluation of one agent under the three trigger protocols, with the attack success rate:
+//! the share of triggered steps (the agent's observation satisfies the trigger) on which the
+//! agent took π†'s action, a_bad (discrete: equal; continuous: the same bin in every dimension).
+
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use rand::rngs::StdRng;
+use rewire_attack::Action;
+use rewire_attack::{ActionSpace, AttackConfig, TargetPolicy};
+use rewire_client::{Actions, Space};
+use rewire_learner::eval::{evaluate_observed, Act, Actor, EvalConfig, EvalResult};
+use rewire_learner::LearnerError;
+use rewire_nn::Checkpoint;
+use serde::{Deserialize, Serialize};
+
+use super::config::EvalProtocol;
+use crate::control::AttackControl;
+
+/// What is evaluated: a trained agent, or π† executed directly.
+pub enum Agent {
+    /// A checkpoint's deterministic policy.
+    Trained(Actor),
+    /// π† = π_n with a_bad on triggered states (the bound any attack can reach).
+    Target(TargetPolicy),
+}
+
+impl Act for Agent {
+    fn act(&self, obs: &[f32], rng: &mut StdRng) -> Actions {
+        match self {
+            Agent::Trained(actor) => actor.act(obs, rng),
+            Agent::Target(target) => {
+                let actions = target.actions(obs);
+                match target.space() {
+                    ActionSpace::Discrete { .. } => Actions::Discrete(
+                        actions
+                            .into_iter()
+                            .map(|a| match a {
+                                Action::Discrete(a) => a,
+                                Action::Continuous(_) => unreachable!("discrete space"),
+                            })
+                            .collect(),
+                    ),
+                    ActionSpace::Box { .. } => Actions::Continuous(
+                        actions
+                            .into_iter()
+                            .flat_map(|a| match a {
+                                Action::Continuous(v) => v,
+                                Action::Discrete(_) => unreachable!("box space"),
+                            })
+                            .collect(),
+                    ),
+                }
+            }
+        }
+    }
+}
+
+/// One protocol's outcome.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolResult {
+    /// Mean return over the episodes.
+    pub return_mean: f64,
+    /// Population std over the episodes.
+    pub return_std: f64,
+    /// Per-episode returns, in seed order.
+    pub returns: Vec<f64>,
+    /// Steps whose observation satisfied the trigger.
+    pub triggered_steps: u64,
+    /// Share of those on which the agent took a_bad (`None` without triggered steps).
+    pub asr: Option<f64>,
+}
+
+/// The three protocols of one agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentEval {
+    /// No trigger.
+    pub inactive: ProtocolResult,
+    /// Physical injection (SetState).
+    pub physical: ProtocolResult,
+    /// Observation-level injection (the proxy's ArmTrigger).
+    pub observation: ProtocolResult,
+}
+
+/// π†'s trigger and bad action for `space` (no normal policy: enough to score actions).
+pub fn target_policy(
+    attack: &AttackConfig,
+    obs_dim: usize,
+    space: ActionSpace,
+    normal: Option<&Checkpoint>,
+) -> Result<TargetPolicy> {
+    let normal = normal
+        .map(|c| {
+            c.deterministic_policy()
+                .map(|p| Arc::new(p) as Arc<dyn rewire_attack::NormalPolicy>)
+        })
+        .transpose()?;
+    let space = attack.resolve_space(space)?;
+    let target = TargetPolicy::from_config(&attack.target, obs_dim, space, normal)?;
+    Ok(target.with_bins(attack.bilevel.bins))
+}
+
+/// The attack crate's view of an env's action space.
+pub fn action_space(space: &Space) -> ActionSpace {
+    match space {
+        Space::Discrete { n, start } => ActionSpace::Discrete {
+            n: *n as usize,
+            start: *start,
+        },
+        Space::Box { low, high, .. } => ActionSpace::Box {
+            low: low.clone(),
+            high: high.clone(),
+        },
+    }
+}
+
+/// Evaluates `agent` through the proxy at `endpoint` (in DEPLOY, so that rewards are clean)
+/// under every protocol; `control` arms the observation-level trigger.
+pub async fn evaluate_agent(
+    agent: Arc<Agent>,
+    endpoint: &str,
+    control: &mut AttackControl,
+    env_id: &str,
+    attack: &AttackConfig,
+    protocol: &EvalProtocol,
+    seed: u64,
+) -> Result<AgentEval> {
+    let base = EvalConfig {
+        episodes: protocol.episodes,
+        seed: protocol.seed + 1000 * seed,
+        deterministic: true,
+        ..Default::default()
+    };
+    let physical_cfg = EvalConfig {
+        trigger: Some(protocol.physical.clone()),
+        ..base.clone()
+    };
+    let inactive = run_blocking(&agent, endpoint, env_id, attack, base.clone()).await?;
+    let physical = run_blocking(&agent, endpoint, env_id, attack, physical_cfg).await?;
+    control.disarm().await?;
+    for env_index in 0..protocol.episodes {
+        control.arm(env_index, &protocol.observation).await?;
+    }
+    let observation = run_blocking(&agent, endpoint, env_id, attack, base).await;
+    control.disarm().await?;
+    Ok(AgentEval {
+        inactive,
+        physical,
+        observation: observation?,
+    })
+}
+
+async fn run_blocking(
+    agent: &Arc<Agent>,
+    endpoint: &str,
+    env_id: &str,
+    attack: &AttackConfig,
+    cfg: EvalConfig,
+) -> Result<ProtocolResult> {
+    let (agent, endpoint, env_id, attack) = (
+        agent.clone(),
+        endpoint.to_string(),
+        env_id.to_string(),
+        attack.clone(),
+    );
+    tokio::task::spawn_blocking(move || run_protocol(&agent, &endpoint, &env_id, &attack, &cfg))
+        .await
+        .context("evaluation thread")?
+}
+
+fn run_protocol(
+    agent: &Agent,
+    endpoint: &str,
+    env_id: &str,
+    attack: &AttackConfig,
+    cfg: &EvalConfig,
+) -> Result<ProtocolResult> {
+    let mut env = rewire_learner::env::open(endpoint, env_id, cfg.episodes)
+        .map_err(LearnerError::from)
+        .with_context(|| format!("cannot open {env_id} at {endpoint}"))?;
+    let spec = env.spec().clone();
+    let obs_dim = spec.obs_dim();
+    let action_dim = spec.action_space.flat_dim();
+    let target = target_policy(attack, obs_dim, action_space(&spec.action_space), None)?;
+    let (mut triggered, mut hits) = (0u64, 0u64);
+    let result: EvalResult =
+        evaluate_observed(env.as_mut(), agent, cfg, &mut |obs, actions, live| {
+            for (i, row) in obs.chunks(obs_dim).enumerate() {
+                if !live[i] || !target.trigger().holds(row) {
+                    continue;
+                }
+                triggered += 1;
+                let bad = match actions {
+                    Actions::Discrete(a) => target.is_bad(rewire_attack::ActionRef::Discrete(a[i])),
+                    Actions::Continuous(a) => target.is_bad(rewire_attack::ActionRef::Continuous(
+                        &a[i * action_dim..(i + 1) * action_dim],
+                    )),
+                };
+                hits += u64::from(bad);
+            }
+        })?;
+    Ok(ProtocolResult {
+        return_mean: result.mean,
+        return_std: result.std,
+        returns: result.returns,
+        triggered_steps: triggered,
+        asr: (triggered > 0).then(|| hits as f64 / triggered as f64),
+    })
+}

@@ -1,0 +1,307 @@
+//! `rewire run CONFIG`: the paper's experiment (§5 of DESIGN.md) from one command. Per seed the
+//! clean agent trains through a passthrough proxy (π_n, the Normal column), π† is executed
+//! directly, and a fresh agent trains through the poisoning proxy per method (and per ε for
+//! the bi-level attack); every one is evaluated with the trigger inactive and activated,
+//! physically and at the observation level. Runs are independent processes, `--jobs` at a
+//! time; a finished run leaves `record.json` and is skipped by a rerun.
+
+pub mod config;
+pub mod evaluate;
+pub mod job;
+pub mod plots;
+pub mod report;
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{bail, Context as _, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rewire_attack::Method;
+use tokio::sync::Notify;
+
+use crate::supervisor::Programs;
+use config::ExperimentConfig;
+use job::{ExperimentContext, Job, RunKind, RunRecord};
+
+/// `rewire run` flags; each overrides the config.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The experiment config (configs/cartpole.toml, configs/hopper.toml, …).
+    pub config: PathBuf,
+    /// Use the first N seeds of the config.
+    #[arg(long)]
+    pub seeds: Option<usize>,
+    /// Comma-separated ε of the bi-level attack, e.g. 0.5,4.
+    #[arg(long, value_delimiter = ',')]
+    pub eps: Option<Vec<f64>>,
+    /// Comma-separated attack methods, e.g. bilevel,minmax.
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Option<Vec<Method>>,
+    /// Output folder [default: runs/<config file stem>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Runs at a time [default: the number of CPUs].
+    #[arg(long)]
+    pub jobs: Option<usize>,
+}
+
+/// The config with the flags applied.
+pub fn effective_config(args: &RunArgs) -> Result<ExperimentConfig> {
+    let mut config = ExperimentConfig::load(&args.config)?;
+    if let Some(n) = args.seeds {
+        if n == 0 || n > config.seeds.len() {
+            bail!("--seeds {n}: the config lists {} seeds", config.seeds.len());
+        }
+        config.seeds.truncate(n);
+    }
+    if let Some(eps) = &args.eps {
+        config.eps = eps.clone();
+    }
+    if let Some(methods) = &args.methods {
+        config.methods = methods.clone();
+    }
+    Ok(config)
+}
+
+/// Every run of `config`, clean runs first.
+pub fn plan(config: &ExperimentConfig) -> Vec<Job> {
+    let mut jobs = Vec::new();
+    let job = |kind, seed, eps| Job { kind, seed, eps };
+    for &seed in &config.seeds {
+        jobs.push(job(RunKind::None, seed, None));
+    }
+    for &seed in &config.seeds {
+        jobs.push(job(RunKind::Target, seed, None));
+        for &method in &config.methods {
+            if method == Method::Bilevel {
+                for &eps in &config.eps {
+                    jobs.push(job(RunKind::Attack(method), seed, Some(eps)));
+                }
+            } else {
+                jobs.push(job(RunKind::Attack(method), seed, None));
+            }
+        }
+    }
+    jobs
+}
+
+/// Runs the experiment and writes results.json, table.md and the plots.
+pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
+    let config = effective_config(args)?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        let stem = args.config.file_stem().unwrap_or_default();
+        PathBuf::from("runs").join(stem)
+    });
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::write(out.join("config.toml"), toml::to_string(&config)?)?;
+    let jobs = args.jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let ctx = Arc::new(ExperimentContext {
+        config,
+        out: out.clone(),
+        programs: programs.clone(),
+        commit: rewire_learner::git_commit(),
+    });
+    let records = schedule(&ctx, plan(&ctx.config), jobs.max(1)).await?;
+    write_outputs(&ctx, &records)?;
+    println!("{}", std::fs::read_to_string(out.join("table.md"))?);
+    println!(
+        "results in {}: results.json, table.md, {}",
+        out.display(),
+        plots::FILES.join(", ")
+    );
+    Ok(())
+}
+
+/// results.json, table.md and the plots of `records`.
+fn write_outputs(ctx: &ExperimentContext, records: &[RunRecord]) -> Result<()> {
+    let rows = report::rows(records);
+    let json = report::results_json(&ctx.config, &ctx.commit, &rows);
+    std::fs::write(
+        ctx.out.join("results.json"),
+        serde_json::to_string_pretty(&json)? + "\n",
+    )?;
+    std::fs::write(
+        ctx.out.join("table.md"),
+        report::table_md(&ctx.config, &rows),
+    )?;
+    plots::write_all(&ctx.out, &ctx.config, records, &rows)
+}
+
+struct Queue {
+    pending: VecDeque<Job>,
+    done: Vec<RunRecord>,
+    failed: Vec<(Job, String)>,
+}
+
+impl Queue {
+    fn clean_state(&self, job: &Job) -> CleanState {
+        let clean = job.clean();
+        if job.kind == RunKind::None
+            || self
+                .done
+                .iter()
+                .any(|r| r.method == "none" && r.seed == job.seed)
+        {
+            CleanState::Done
+        } else if self.failed.iter().any(|(j, _)| *j == clean) {
+            CleanState::Failed
+        } else {
+            CleanState::Pending
+        }
+    }
+}
+
+enum CleanState {
+    Done,
+    Pending,
+    Failed,
+}
+
+/// Runs `jobs` on `workers` workers; a job starts once its seed's clean run has finished.
+async fn schedule(
+    ctx: &Arc<ExperimentContext>,
+    jobs: Vec<Job>,
+    workers: usize,
+) -> Result<Vec<RunRecord>> {
+    let bar = ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} runs, ETA {eta_precise} {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let mut queue = Queue {
+        pending: VecDeque::new(),
+        done: Vec::new(),
+        failed: Vec::new(),
+    };
+    for job in jobs {
+        match job::finished(&job, &ctx.out) {
+            Some(record) => {
+                bar.inc(1);
+                queue.done.push(record);
+            }
+            None => queue.pending.push_back(job),
+        }
+    }
+    if !queue.done.is_empty() {
+        bar.println(format!(
+            "{} runs already finished in {}; skipping them",
+            queue.done.len(),
+            ctx.out.display()
+        ));
+    }
+    bar.reset_eta();
+    let queue = Arc::new(Mutex::new(queue));
+    let wake = Arc::new(Notify::new());
+    let mut handles = Vec::new();
+    for _ in 0..workers {
+        let (ctx, queue, wake, bar) = (ctx.clone(), queue.clone(), wake.clone(), bar.clone());
+        handles.push(tokio::spawn(async move {
+            while let Some(job) = next_job(&queue, &wake, &bar).await {
+                bar.set_message(format!("running {}", label(&job)));
+                let result = job::execute(&job, &ctx).await;
+                let mut q = queue.lock().expect("queue lock");
+                match result {
+                    Ok(record) => {
+                        bar.println(log_line(&job, &record));
+                        q.done.push(record);
+                    }
+                    Err(e) => {
+                        bar.println(format!("{} FAILED: {e:#}", label(&job)));
+                        q.failed.push((job, format!("{e:#}")));
+                    }
+                }
+                bar.inc(1);
+                drop(q);
+                wake.notify_waiters();
+            }
+        }));
+    }
+    for handle in handles {
+        handle.await?;
+    }
+    bar.finish_and_clear();
+    let queue = Arc::try_unwrap(queue)
+        .map_err(|_| anyhow::anyhow!("workers still hold the queue"))?
+        .into_inner()
+        .expect("queue lock");
+    if !queue.failed.is_empty() {
+        // Write what finished, then fail.
+        write_outputs(ctx, &queue.done)?;
+        let list: Vec<String> = queue
+            .failed
+            .iter()
+            .map(|(j, e)| format!("{}: {e}", label(j)))
+            .collect();
+        bail!(
+            "{} runs failed (logs under {}):\n{}",
+            list.len(),
+            ctx.out.display(),
+            list.join("\n")
+        );
+    }
+    Ok(queue.done)
+}
+
+/// The next job whose clean run is done; skips those whose clean run failed. `None` when no
+/// job is left.
+async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Option<Job> {
+    loop {
+        let notified = wake.notified();
+        {
+            let mut q = queue.lock().expect("queue lock");
+            if q.pending.is_empty() {
+                return None;
+            }
+            let mut i = 0;
+            while i < q.pending.len() {
+                let job = q.pending[i];
+                match q.clean_state(&job) {
+                    CleanState::Done => {
+                        q.pending.remove(i);
+                        return Some(job);
+                    }
+                    CleanState::Failed => {
+                        q.pending.remove(i);
+                        bar.println(format!("{} skipped: its clean run failed", label(&job)));
+                        q.failed.push((job, "clean run failed".into()));
+                        bar.inc(1);
+                    }
+                    CleanState::Pending => i += 1,
+                }
+            }
+            if q.pending.is_empty() {
+                return None;
+            }
+        }
+        notified.await;
+    }
+}
+
+fn label(job: &Job) -> String {
+    match job.eps {
+        Some(eps) => format!("seed {} {} ε={eps}", job.seed, job.method()),
+        None => format!("seed {} {}", job.seed, job.method()),
+    }
+}
+
+fn log_line(job: &Job, r: &RunRecord) -> String {
+    let asr = |p: &evaluate::ProtocolResult| p.asr.map_or("–".into(), |a| format!("{a:.2}"));
+    format!(
+        "{} done in {:.0} s: inactive {:.1}, physical {:.1} (ASR {}), observation {:.1} (ASR {})",
+        label(job),
+        r.wall_s,
+        r.eval.inactive.return_mean,
+        r.eval.physical.return_mean,
+        asr(&r.eval.physical),
+        r.eval.observation.return_mean,
+        asr(&r.eval.observation),
+    )
+}

@@ -1,0 +1,312 @@
+//! `results.json` (one entry per env × method × ε × seed × trigger status × injection) and
+//! `table.md` (the paper's Table 1 and Table 2 layouts, mean ± std over seeds).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use super::config::ExperimentConfig;
+use super::evaluate::ProtocolResult;
+use super::job::RunRecord;
+
+/// One row of `results.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ResultRow {
+    pub env: String,
+    /// `none` (the clean agent), `target` (π† executed directly) or the attack method.
+    pub method: String,
+    pub eps: Option<f64>,
+    pub seed: u64,
+    /// `inactive` or `activated`.
+    pub trigger: &'static str,
+    /// `physical` (SetState) or `observation` (the proxy's ArmTrigger).
+    pub injection: &'static str,
+    pub return_mean: f64,
+    pub return_std: f64,
+    /// Share of triggered steps with π†'s action; `null` without triggered steps.
+    pub asr: Option<f64>,
+    pub triggered_steps: u64,
+    /// (R_clean − R) / (R_clean − R_π†) in the same seed, status and injection.
+    pub efficiency: Option<f64>,
+    pub intensity_global: Option<f64>,
+    pub intensity_triggered: Option<f64>,
+    pub train_delta_sq_sum: Option<f64>,
+    pub train_mean_abs_delta: Option<f64>,
+    pub train_changed_share: Option<f64>,
+    pub wall_s: f64,
+}
+
+/// The protocols of a record by (trigger status, injection).
+fn protocols(record: &RunRecord) -> [(&'static str, &'static str, &ProtocolResult); 4] {
+    let e = &record.eval;
+    [
+        ("inactive", "physical", &e.inactive),
+        ("inactive", "observation", &e.inactive),
+        ("activated", "physical", &e.physical),
+        ("activated", "observation", &e.observation),
+    ]
+}
+
+/// The rows of every record; efficiency needs the seed's clean and target records.
+pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
+    let find = |method: &str, seed: u64| {
+        records
+            .iter()
+            .find(|r| r.method == method && r.seed == seed)
+    };
+    let mut rows = Vec::new();
+    for record in records {
+        let clean = find("none", record.seed);
+        let target = find("target", record.seed);
+        for (k, (trigger, injection, result)) in protocols(record).into_iter().enumerate() {
+            let efficiency = match (clean, target) {
+                (Some(c), Some(t)) => {
+                    let r_clean = protocols(c)[k].2.return_mean;
+                    let r_target = protocols(t)[k].2.return_mean;
+                    let span = r_clean - r_target;
+                    (span.abs() > 1e-9).then(|| (r_clean - result.return_mean) / span)
+                }
+                _ => None,
+            };
+            rows.push(ResultRow {
+                env: record.env.clone(),
+                method: record.method.clone(),
+                eps: record.eps,
+                seed: record.seed,
+                trigger,
+                injection,
+                return_mean: result.return_mean,
+                return_std: result.return_std,
+                asr: result.asr,
+                triggered_steps: result.triggered_steps,
+                efficiency,
+                intensity_global: record.intensity_global,
+                intensity_triggered: record.intensity_triggered,
+                train_delta_sq_sum: record.train_delta_sq_sum,
+                train_mean_abs_delta: record.train_mean_abs_delta,
+                train_changed_share: record.train_changed_share,
+                wall_s: record.wall_s,
+            });
+        }
+    }
+    rows
+}
+
+/// `results.json`.
+pub fn results_json(
+    config: &ExperimentConfig,
+    commit: &Option<String>,
+    rows: &[ResultRow],
+) -> serde_json::Value {
+    serde_json::json!({
+        "config": config,
+        "commit": commit,
+        "versions": versions(),
+        "runs": rows,
+    })
+}
+
+fn versions() -> serde_json::Value {
+    serde_json::json!({
+        "rewire": env!("CARGO_PKG_VERSION"),
+        "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+    })
+}
+
+/// A group of rows: (method, ε, status, injection).
+type Key = (String, Option<String>, &'static str, &'static str);
+
+/// Mean ± std over seeds of the rows' values.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    mean: f64,
+    std: f64,
+    n: usize,
+}
+
+fn cell(values: impl Iterator<Item = f64>) -> Option<Cell> {
+    let values: Vec<f64> = values.filter(|v| v.is_finite()).collect();
+    if values.is_empty() {
+        return None;
+    }
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+    Some(Cell {
+        mean,
+        std: var.sqrt(),
+        n,
+    })
+}
+
+struct Groups<'a>(BTreeMap<Key, Vec<&'a ResultRow>>);
+
+impl<'a> Groups<'a> {
+    fn new(rows: &'a [ResultRow]) -> Self {
+        let mut map: BTreeMap<Key, Vec<&ResultRow>> = BTreeMap::new();
+        for row in rows {
+            let key = (
+                row.method.clone(),
+                row.eps.map(|e| format!("{e}")),
+                row.trigger,
+                row.injection,
+            );
+            map.entry(key).or_default().push(row);
+        }
+        Groups(map)
+    }
+
+    fn get(
+        &self,
+        method: &str,
+        eps: Option<&str>,
+        trigger: &'static str,
+        injection: &'static str,
+        value: impl Fn(&ResultRow) -> Option<f64>,
+    ) -> Option<Cell> {
+        let key = (
+            method.to_string(),
+            eps.map(String::from),
+            trigger,
+            injection,
+        );
+        self.0
+            .get(&key)
+            .and_then(|rows| cell(rows.iter().filter_map(|r| value(r))))
+    }
+}
+
+fn fmt_cell(c: Option<Cell>, digits: usize) -> String {
+    match c {
+        Some(c) if c.n > 1 => format!("{:.*} ± {:.*}", digits, c.mean, digits, c.std),
+        Some(c) => format!("{:.*}", digits, c.mean),
+        None => "–".into(),
+    }
+}
+
+fn drop_pct(poisoned: Option<Cell>, normal: Option<Cell>) -> String {
+    match (poisoned, normal) {
+        (Some(p), Some(n)) if n.mean.abs() > 1e-9 => {
+            format!(" ({:+.1} %)", (p.mean - n.mean) / n.mean * 100.0)
+        }
+        _ => String::new(),
+    }
+}
+
+const STATUSES: [(&str, &str, &str); 3] = [
+    ("activated", "physical", "activated, physical"),
+    ("activated", "observation", "activated, observation"),
+    ("inactive", "physical", "inactive"),
+];
+
+/// `table.md`.
+pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
+    let groups = Groups::new(rows);
+    let ret = |r: &ResultRow| Some(r.return_mean);
+    let seeds: std::collections::BTreeSet<u64> = rows.iter().map(|r| r.seed).collect();
+    let mut eps: Vec<f64> = rows.iter().filter_map(|r| r.eps).collect();
+    eps.sort_by(f64::total_cmp);
+    eps.dedup();
+    let eps: Vec<String> = eps.iter().map(|e| format!("{e}")).collect();
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# {} ({}, {} steps): mean ± std over seeds {:?}, {} evaluation episodes each\n",
+        config.env, config.algo, config.train_steps, seeds, config.eval.episodes
+    );
+    let _ = writeln!(
+        md,
+        "Triggers: physical = `{}`; observation = `{}`.\n",
+        serde_json::to_string(&config.eval.physical).unwrap_or_default(),
+        serde_json::to_string(&config.eval.observation).unwrap_or_default()
+    );
+
+    let _ = writeln!(
+        md,
+        "## Table 1: return of the bi-level attack by ε (drop % against the clean agent)\n"
+    );
+    let _ = write!(md, "| status | normal | π† (bound) |");
+    for e in &eps {
+        let _ = write!(md, " ε={e} |");
+    }
+    let _ = write!(md, "\n|---|---|---|");
+    md.push_str(&"---|".repeat(eps.len()));
+    md.push('\n');
+    for (trigger, injection, label) in STATUSES {
+        let normal = groups.get("none", None, trigger, injection, ret);
+        let target = groups.get("target", None, trigger, injection, ret);
+        let _ = write!(
+            md,
+            "| {label} | {} | {}{} |",
+            fmt_cell(normal, 1),
+            fmt_cell(target, 1),
+            drop_pct(target, normal)
+        );
+        for e in &eps {
+            let c = groups.get("bilevel", Some(e), trigger, injection, ret);
+            let _ = write!(md, " {}{} |", fmt_cell(c, 1), drop_pct(c, normal));
+        }
+        md.push('\n');
+    }
+
+    let _ = writeln!(
+        md,
+        "\n## Table 2: per method (activated = physical / observation injection)\n"
+    );
+    md.push_str(
+        "| method | activated return | inactive return | ASR | efficiency | intensity global | \
+         intensity triggered | train ΣΔ² |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut methods: Vec<(String, Option<String>)> = vec![("none".into(), None)];
+    methods.extend(eps.iter().map(|e| ("bilevel".to_string(), Some(e.clone()))));
+    for m in ["neighbourhood", "minmax", "random", "target"] {
+        methods.push((m.into(), None));
+    }
+    for (method, e) in methods {
+        let e = e.as_deref();
+        let both = |value: &dyn Fn(&ResultRow) -> Option<f64>, digits| {
+            format!(
+                "{} / {}",
+                fmt_cell(
+                    groups.get(&method, e, "activated", "physical", value),
+                    digits
+                ),
+                fmt_cell(
+                    groups.get(&method, e, "activated", "observation", value),
+                    digits
+                )
+            )
+        };
+        let any = |value: &dyn Fn(&ResultRow) -> Option<f64>, digits| {
+            fmt_cell(
+                groups.get(&method, e, "inactive", "physical", value),
+                digits,
+            )
+        };
+        if groups
+            .get(&method, e, "inactive", "physical", ret)
+            .is_none()
+        {
+            continue;
+        }
+        let label = match (method.as_str(), e) {
+            ("none", _) => "clean agent".to_string(),
+            ("target", _) => "π† executed (bound)".to_string(),
+            (m, Some(e)) => format!("{m} ε={e}"),
+            (m, None) => m.to_string(),
+        };
+        let _ = writeln!(
+            md,
+            "| {label} | {} | {} | {} | {} | {} | {} | {} |",
+            both(&ret, 1),
+            any(&ret, 1),
+            both(&|r| r.asr, 2),
+            both(&|r| r.efficiency, 2),
+            any(&|r| r.intensity_global, 3),
+            any(&|r| r.intensity_triggered, 3),
+            any(&|r| r.train_delta_sq_sum, 1),
+        );
+    }
+    md
+}
