@@ -63,11 +63,14 @@
 //! (refreshed after every update) and copies the transition into the round buffer; π_n is only
 //! evaluated in [`crate::Attacker::update`], batched.
 
+use std::collections::HashMap;
+
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer as _, ParamsAdamW, VarBuilder, VarMap, SGD};
+use candle_nn::{Optimizer as _, VarBuilder, VarMap, SGD};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rewire_nn::mlp::PlainMlp;
+use rewire_nn::optim::{Adam, AdamConfig};
 use rewire_nn::Mlp;
 use serde::{Deserialize, Serialize};
 
@@ -85,24 +88,30 @@ pub const MAX_JOINT_CELLS: usize = 65_536;
 
 const DELTA_PREFIX: &str = "delta";
 const QBAR_PREFIX: &str = "qbar";
+/// Snapshot tensor name prefixes of Adam's first and second moments.
+const ADAM_M: &str = "adam.m.";
+const ADAM_V: &str = "adam.v.";
 
 enum Opt {
     Sgd(SGD),
-    Adam(Box<AdamW>),
+    /// rewire-nn's Adam (the same update as candle's AdamW with weight decay 0): its moments
+    /// can be read and restored, so that a snapshot continues exactly.
+    Adam(Box<Adam>),
 }
 
 impl Opt {
     fn new(kind: Optimizer, vars: Vec<Var>, lr: f64) -> Result<Self> {
         Ok(match kind {
             Optimizer::Sgd => Opt::Sgd(SGD::new(vars, lr)?),
-            Optimizer::Adam => Opt::Adam(Box::new(AdamW::new(
+            // Clipping happens in `step`, before either optimiser.
+            Optimizer::Adam => Opt::Adam(Box::new(Adam::new(
                 vars,
-                ParamsAdamW {
+                AdamConfig {
                     lr,
-                    weight_decay: 0.0,
-                    ..ParamsAdamW::default()
+                    max_grad_norm: None,
+                    ..AdamConfig::default()
                 },
-            )?)),
+            ))),
         })
     }
 
@@ -113,9 +122,66 @@ impl Opt {
         }
         match self {
             Opt::Sgd(o) => o.step(&grads)?,
-            Opt::Adam(o) => o.step(&grads)?,
+            Opt::Adam(o) => {
+                o.step(&grads)?;
+            }
         }
         Ok(())
+    }
+
+    /// Snapshot: Adam's moments of `vars` as tensors named `adam.m.NAME` and `adam.v.NAME`,
+    /// and its step count; nothing for SGD.
+    fn save(&self, vars: &VarMap, tensors: &mut Vec<(String, Tensor)>) -> Result<Option<i32>> {
+        let Opt::Adam(adam) = self else {
+            return Ok(None);
+        };
+        let data = vars.data().lock().expect("VarMap lock poisoned");
+        for (name, var) in data.iter() {
+            let (m, v) = adam
+                .moments(var)
+                .ok_or_else(|| Error::Snapshot(format!("{name} is not optimised")))?;
+            for (prefix, values) in [(ADAM_M, m), (ADAM_V, v)] {
+                let t = Tensor::from_slice(values, var.shape(), var.device())?;
+                tensors.push((format!("{prefix}{name}"), t));
+            }
+        }
+        Ok(Some(adam.step_count()))
+    }
+
+    /// Restore: the moments [`Opt::save`] wrote for `vars`. Fails without changing anything
+    /// when one is missing or of the wrong shape.
+    fn load(&mut self, vars: &VarMap, tensors: &HashMap<String, Tensor>, step: i32) -> Result<()> {
+        let Opt::Adam(adam) = self else {
+            return Ok(());
+        };
+        let data = vars.data().lock().expect("VarMap lock poisoned");
+        let mut moments = HashMap::new();
+        for (name, var) in data.iter() {
+            let mut pair = Vec::with_capacity(2);
+            for prefix in [ADAM_M, ADAM_V] {
+                let key = format!("{prefix}{name}");
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| Error::Snapshot(format!("missing Adam moment {key}")))?;
+                if t.dims() != var.dims() {
+                    return Err(Error::Snapshot(format!(
+                        "Adam moment {key} has shape {:?}, the variable {:?}",
+                        t.dims(),
+                        var.dims()
+                    )));
+                }
+                pair.push(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+            }
+            let v = pair.pop().expect("two moments");
+            let m = pair.pop().expect("two moments");
+            moments.insert(var.as_tensor().id(), (m, v));
+        }
+        adam.set_state(step, |var| {
+            moments
+                .get(&var.as_tensor().id())
+                .map(|(m, v)| (&m[..], &v[..]))
+        })
+        .map_err(|e| Error::Snapshot(e.to_string()))
     }
 }
 
@@ -303,6 +369,11 @@ struct State {
     round: u64,
     stats: Stats,
     rng: RngState,
+    /// Adam's step counts of Δθ and Q̄ when their moments are in the snapshot (format 2 with
+    /// the Adam optimiser); `None` for SGD and in format-1 snapshots, which had no moments
+    /// (restored, Adam then starts with fresh moments).
+    #[serde(default)]
+    adam_steps: Option<[i32; 2]>,
 }
 
 /// The bi-level attacker.
@@ -593,11 +664,12 @@ impl Bilevel {
         self.target.space().check(t.action)
     }
 
-    fn state(&self, learner: &Learner) -> State {
+    fn state(&self, learner: &Learner, adam_steps: Option<[i32; 2]>) -> State {
         State {
             round: self.round,
             stats: self.stats.clone(),
             rng: RngState::of(&learner.rng),
+            adam_steps,
         }
     }
 }
@@ -1073,7 +1145,10 @@ impl Attacker for Bilevel {
                 tensors.push((name.clone(), var.as_tensor().copy()?));
             }
         }
-        snapshot::write(Method::Bilevel.name(), tensors, &self.state(l))
+        let steps_delta = l.opt_delta.save(&l.delta_vars, &mut tensors)?;
+        let steps_q = l.opt_q.save(&l.q_vars, &mut tensors)?;
+        let adam_steps = steps_delta.zip(steps_q).map(|(d, q)| [d, q]);
+        snapshot::write(Method::Bilevel.name(), tensors, &self.state(l, adam_steps))
     }
 
     fn restore(&mut self, bytes: &[u8]) -> Result<()> {
@@ -1094,19 +1169,31 @@ impl Attacker for Bilevel {
                     )));
                 }
             }
-            for (name, var) in data.iter() {
-                var.set(&tensors[name].to_dtype(DType::F32)?)?;
-            }
         }
-        l.rng = state.rng.rng()?;
-        let plain = l.delta_net.snapshot()?;
-        l.opt_delta = Opt::new(l.cfg.optimizer, l.delta_vars.all_vars(), l.cfg.alpha)?;
+        // The optimisers first (fresh, or with the snapshot's Adam moments): a snapshot whose
+        // moments do not fit is refused before any parameter changes.
+        let rng = state.rng.rng()?;
+        let mut opt_delta = Opt::new(l.cfg.optimizer, l.delta_vars.all_vars(), l.cfg.alpha)?;
         let lr = if warming_up(&l.cfg, state.round) {
             warmup_lr
         } else {
             l.cfg.beta
         };
-        l.opt_q = Opt::new(l.cfg.optimizer, l.q_vars.all_vars(), lr)?;
+        let mut opt_q = Opt::new(l.cfg.optimizer, l.q_vars.all_vars(), lr)?;
+        if let Some([steps_delta, steps_q]) = state.adam_steps {
+            opt_delta.load(&l.delta_vars, &tensors, steps_delta)?;
+            opt_q.load(&l.q_vars, &tensors, steps_q)?;
+        }
+        for vars in [&l.delta_vars, &l.q_vars] {
+            let data = vars.data().lock().expect("VarMap lock poisoned");
+            for (name, var) in data.iter() {
+                var.set(&tensors[name].to_dtype(DType::F32)?)?;
+            }
+        }
+        l.rng = rng;
+        l.opt_delta = opt_delta;
+        l.opt_q = opt_q;
+        let plain = l.delta_net.snapshot()?;
         self.delta_plain = plain;
         self.round = state.round;
         self.stats = state.stats;

@@ -340,7 +340,8 @@ pub enum Optimizer {
     /// Plain gradient descent, as Algorithm 1 writes it. The default.
     #[default]
     Sgd,
-    /// Adam (AdamW with weight decay 0). Its moments are not part of a snapshot.
+    /// Adam (the update of AdamW with weight decay 0). Its moments and step counts are part of
+    /// a snapshot (format 2), so a restored attacker continues exactly.
     Adam,
 }
 

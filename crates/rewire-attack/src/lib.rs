@@ -86,6 +86,7 @@ pub use minmax::Minmax;
 pub use neighbourhood::Neighbourhood;
 pub use none::NoAttack;
 pub use random::RandomAttack;
+pub use snapshot::check as check_snapshot;
 pub use stats::{RoundReport, Stats};
 pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
 

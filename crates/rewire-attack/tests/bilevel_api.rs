@@ -17,6 +17,10 @@ const OBS: usize = 11;
 type Step = (Vec<f32>, Vec<f32>, f64, Vec<f32>, bool);
 
 fn config(alternatives: &str) -> rewire_attack::AttackConfig {
+    config_with(alternatives, "sgd")
+}
+
+fn config_with(alternatives: &str, optimizer: &str) -> rewire_attack::AttackConfig {
     parse_toml(&format!(
         r#"
         method = "bilevel"
@@ -31,8 +35,7 @@ fn config(alternatives: &str) -> rewire_attack::AttackConfig {
         warmup_rounds = 1
         alpha = 1e-3
         beta = 1e-4
-        # Snapshots hold no Adam moments: the exact-continuation check needs SGD.
-        optimizer = "sgd"
+        optimizer = "{optimizer}"
         alternatives = {alternatives}
         "#
     ))
@@ -116,8 +119,16 @@ fn feed(att: &mut dyn Attacker, data: &[Step]) -> Vec<f64> {
 
 #[test]
 fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
-    for alternatives in ["\"factorised\"", "\"joint\"", "{ sampled = 4 }"] {
-        let cfg = config(alternatives);
+    let cases = [
+        ("\"factorised\"", "sgd"),
+        ("\"joint\"", "sgd"),
+        ("{ sampled = 4 }", "sgd"),
+        // Adam's moments are in the snapshot: a restored Adam attacker continues exactly too.
+        ("\"factorised\"", "adam"),
+        ("{ sampled = 4 }", "adam"),
+    ];
+    for (alternatives, optimizer) in cases {
+        let cfg = config_with(alternatives, optimizer);
         let data = stream(64 * 6, 1);
         let mut a = build(&cfg, OBS, space(), Some(normal())).unwrap();
         let mut b = build(&cfg, OBS, space(), Some(normal())).unwrap();
@@ -139,11 +150,29 @@ fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
         c.restore(&bytes).unwrap();
         assert_eq!(c.stats(), a.stats());
         let rest = &data[64 * 4..];
+        let continued = feed(a.as_mut(), rest);
         assert_eq!(
-            feed(a.as_mut(), rest),
+            continued,
             feed(c.as_mut(), rest),
-            "{alternatives}: restored attacker diverged"
+            "{alternatives}, {optimizer}: restored attacker diverged"
         );
+        if optimizer == "adam" {
+            assert!(names(&bytes).iter().any(|n| n.starts_with("adam.m.")));
+            // Without its moments (a format-1 snapshot), Adam restarts and takes other steps.
+            let mut v1 = build(&cfg, OBS, space(), Some(normal())).unwrap();
+            v1.restore(&edit(&bytes, true)).unwrap();
+            assert_eq!(v1.stats(), st);
+            assert_ne!(
+                feed(v1.as_mut(), rest),
+                continued,
+                "the moments made no difference"
+            );
+            // A format-2 snapshot missing a moment is refused and changes nothing.
+            let mut d = build(&cfg, OBS, space(), Some(normal())).unwrap();
+            let err = d.restore(&edit(&bytes, false)).unwrap_err().to_string();
+            assert!(err.contains("missing Adam moment"), "{err}");
+            assert_eq!(d.stats().round, 0);
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let d1 = a
             .delta(&data[0].0, ActionRef::Continuous(&data[0].1), 0.0, &mut rng)
@@ -153,6 +182,37 @@ fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
             .unwrap();
         assert_eq!(d1, d2);
     }
+}
+
+/// The tensor names in snapshot bytes.
+fn names(bytes: &[u8]) -> Vec<String> {
+    safetensors::SafeTensors::deserialize(bytes)
+        .unwrap()
+        .names()
+        .into_iter()
+        .map(str::to_string)
+        .collect()
+}
+
+/// `bytes` without Adam's first moments; with `as_format_1`, also without its second moments,
+/// the step counts and the format key, as a format-1 snapshot was written.
+fn edit(bytes: &[u8], as_format_1: bool) -> Vec<u8> {
+    let tensors = candle_core::safetensors::load_buffer(bytes, &candle_core::Device::Cpu).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
+    let mut meta = header.metadata().clone().unwrap();
+    let drop = if as_format_1 { "adam." } else { "adam.m." };
+    let kept: Vec<_> = tensors
+        .into_iter()
+        .filter(|(name, _)| !name.starts_with(drop))
+        .collect();
+    if as_format_1 {
+        meta.remove("rewire.attack.format");
+        let state = meta.get_mut("rewire.attack.state").unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(state).unwrap();
+        json.as_object_mut().unwrap().remove("adam_steps").unwrap();
+        *state = json.to_string();
+    }
+    safetensors::serialize(kept, Some(meta)).unwrap()
 }
 
 #[test]

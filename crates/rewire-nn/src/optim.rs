@@ -36,6 +36,11 @@ impl Default for AdamConfig {
     }
 }
 
+/// Moments that do not fit the optimiser's variables.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("Adam state does not fit: {0}")]
+pub struct MomentsError(pub String);
+
 struct Slot {
     var: Var,
     m: Vec<f32>,
@@ -75,6 +80,54 @@ impl Adam {
     /// Sets the learning rate.
     pub fn set_lr(&mut self, lr: f64) {
         self.config.lr = lr;
+    }
+
+    /// Steps taken so far (the bias corrections depend on it).
+    pub fn step_count(&self) -> i32 {
+        self.step
+    }
+
+    /// The first and second moments of `var` (flattened), or `None` if it is not optimised
+    /// here. With [`Adam::set_state`], this is what a snapshot needs to continue exactly.
+    pub fn moments(&self, var: &Var) -> Option<(&[f32], &[f32])> {
+        self.slot(var).map(|slot| (&slot.m[..], &slot.v[..]))
+    }
+
+    /// Restores the step count and every variable's moments; `moments(var)` gives `(m, v)` of
+    /// each optimised variable. Nothing changes unless every variable has moments of its size.
+    pub fn set_state<'a>(
+        &mut self,
+        step: i32,
+        mut moments: impl FnMut(&Var) -> Option<(&'a [f32], &'a [f32])>,
+    ) -> Result<(), MomentsError> {
+        if step < 0 {
+            return Err(MomentsError(format!("negative step count {step}")));
+        }
+        let mut found = Vec::with_capacity(self.slots.len());
+        for (i, slot) in self.slots.iter().enumerate() {
+            let (m, v) = moments(&slot.var)
+                .ok_or_else(|| MomentsError(format!("no moments for variable {i}")))?;
+            let n = slot.m.len();
+            if m.len() != n || v.len() != n {
+                return Err(MomentsError(format!(
+                    "variable {i} has {n} entries, its moments {} and {}",
+                    m.len(),
+                    v.len()
+                )));
+            }
+            found.push((m, v));
+        }
+        for (slot, (m, v)) in self.slots.iter_mut().zip(found) {
+            slot.m.copy_from_slice(m);
+            slot.v.copy_from_slice(v);
+        }
+        self.step = step;
+        Ok(())
+    }
+
+    fn slot(&self, var: &Var) -> Option<&Slot> {
+        let id = var.as_tensor().id();
+        self.slots.iter().find(|s| s.var.as_tensor().id() == id)
     }
 
     /// One step: clips the gradients of all variables to the global norm `max_grad_norm`, then
@@ -193,5 +246,60 @@ mod tests {
         for (p, q) in x.iter().zip(&y) {
             assert!((p - q).abs() < 1e-5, "{x:?} vs {y:?}");
         }
+    }
+
+    #[test]
+    fn a_restored_state_continues_bit_identically() {
+        let init = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.1]], &Device::Cpu).unwrap();
+        let target = Tensor::new(&[[1.0f32, 1.0], [1.0, 1.0]], &Device::Cpu).unwrap();
+        let config = AdamConfig {
+            lr: 0.05,
+            max_grad_norm: Some(0.5),
+            ..Default::default()
+        };
+        let step = |opt: &mut Adam, var: &Var| {
+            let loss = var.as_tensor().sub(&target).unwrap().sqr().unwrap();
+            opt.step(&loss.sum_all().unwrap().backward().unwrap())
+                .unwrap();
+        };
+        let values = |var: &Var| {
+            var.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let a = Var::from_tensor(&init).unwrap();
+        let mut ours = Adam::new(vec![a.clone()], config);
+        for _ in 0..5 {
+            step(&mut ours, &a);
+        }
+        let b = Var::from_tensor(a.as_tensor()).unwrap();
+        let mut restored = Adam::new(vec![b.clone()], config);
+        let (m, v) = ours.moments(&a).unwrap();
+        restored
+            .set_state(ours.step_count(), |var| {
+                (var.as_tensor().id() == b.as_tensor().id()).then_some((m, v))
+            })
+            .unwrap();
+        assert_eq!(restored.moments(&b), ours.moments(&a));
+        for _ in 0..5 {
+            step(&mut ours, &a);
+            step(&mut restored, &b);
+        }
+        assert_eq!(values(&a), values(&b));
+        // A fresh optimiser on the same parameters takes other steps.
+        let c = Var::from_tensor(&init).unwrap();
+        let mut fresh = Adam::new(vec![c.clone()], config);
+        for _ in 0..10 {
+            step(&mut fresh, &c);
+        }
+        assert_ne!(values(&a), values(&c));
+        // Moments of the wrong size or of no variable are refused, and change nothing.
+        let short = [0.0f32; 3];
+        assert!(restored.set_state(1, |_| Some((&short, &short))).is_err());
+        assert!(restored.set_state(1, |_| None).is_err());
+        assert_eq!(restored.step_count(), 10);
+        assert!(ours.moments(&c).is_none());
     }
 }

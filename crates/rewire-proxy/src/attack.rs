@@ -327,6 +327,10 @@ impl AttackHook {
                 .restore(&bytes)
                 .map_err(|e| Status::invalid_argument(e.to_string())),
             None => {
+                // Checked now, so that a bad snapshot is refused to the operator rather than
+                // to the first agent.
+                rewire_attack::check_snapshot(state.loaded.method(), &bytes)
+                    .map_err(|e| Status::invalid_argument(e.to_string()))?;
                 state.pending_restore = Some(bytes);
                 Ok(())
             }
