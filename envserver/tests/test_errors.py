@@ -10,7 +10,7 @@ import pytest
 from conftest import MAX_ENVS, wait_until
 from rewire_envserver.client import Session, open_channel
 from rewire_envserver.proto import env_pb2 as pb
-from rewire_envserver.server import BackgroundServer, ServerConfig
+from rewire_envserver.server import MAX_MESSAGE_BYTES, BackgroundServer, ServerConfig
 
 INVALID = grpc.StatusCode.INVALID_ARGUMENT
 PRECONDITION = grpc.StatusCode.FAILED_PRECONDITION
@@ -189,6 +189,32 @@ def test_large_message_reaches_the_server(open_session):
     """A 6 MiB request passes the transport (64 MiB limit) and gets the server's own answer."""
     s = made(open_session, "Hopper-v5")
     expect_status(INVALID, s.step_continuous, np.zeros((2, 3 * 262_144)), match="shape")
+
+
+def test_oversized_message_is_resource_exhausted(server, open_session):
+    """Over the 64 MiB limit the server refuses with RESOURCE_EXHAUSTED. The client here has no
+    limit of its own: with the default CHANNEL_OPTIONS the client refuses first (its error says
+    CLIENT), which is easy to mistake for the server's answer. Other streams carry on."""
+    other = made(open_session, "CartPole-v1", n=1)
+    unlimited = grpc.insecure_channel(
+        server.address,
+        options=[("grpc.max_send_message_length", -1), ("grpc.max_receive_message_length", -1)],
+    )
+    try:
+        s = Session(unlimited, timeout=60)
+        s.make("Hopper-v5", num_envs=1)
+        s.reset(seed=0)
+        n = MAX_MESSAGE_BYTES // 4 + 1024
+        req = pb.EnvRequest(step=pb.Step(continuous=pb.Tensor(shape=[1, n], data=np.zeros(n))))
+        details = expect_status(grpc.StatusCode.RESOURCE_EXHAUSTED, s.call, req)
+        assert "SERVER" in details and "larger than max" in details, details
+    finally:
+        unlimited.close()
+    assert len(other.step_discrete([0]).reward) == 1
+    details = expect_status(
+        grpc.StatusCode.RESOURCE_EXHAUSTED, made(open_session, "Hopper-v5", n=1).call, req
+    )
+    assert "CLIENT" in details, details
 
 
 # ------------------------------------------------------------------------- SetState

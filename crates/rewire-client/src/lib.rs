@@ -9,6 +9,7 @@
 use std::collections::HashMap;
 use std::time::Duration;
 
+use prost::Message as _;
 use rewire_proto::v1::{
     self as pb, env_client::EnvClient, env_request::Request, env_response::Response,
 };
@@ -380,6 +381,15 @@ impl EnvSession {
         let request = pb::EnvRequest {
             request: Some(request),
         };
+        // Refused here, with the status a server gives (tonic's encoder would reset the stream
+        // instead, which reads as an INTERNAL h2 error); the session stays usable.
+        let size = request.encoded_len();
+        if size > MAX_MESSAGE_BYTES {
+            return Err(Error::Status(tonic::Status::resource_exhausted(format!(
+                "a request of {size} bytes exceeds the {} MiB message limit",
+                MAX_MESSAGE_BYTES >> 20
+            ))));
+        }
         if self.requests.send(request).await.is_err() {
             // The stream is gone; its status (if any) is the real answer.
             return self

@@ -65,7 +65,7 @@ async fn drive(
     mut inbound: Streaming<EnvRequest>,
     downstream: &mpsc::Sender<Result<EnvResponse, Status>>,
 ) -> Result<(), Status> {
-    let make = match inbound.message().await? {
+    let make = match inbound.message().await.map_err(agent_status)? {
         Some(EnvRequest {
             request: Some(Request::Make(make)),
         }) => make,
@@ -133,6 +133,12 @@ async fn pump_requests(
             Ok(Some(request)) => request,
             // The agent half-closed: dropping `upstream` half-closes the upstream session too.
             Ok(None) => return,
+            // A message the agent sent but the proxy cannot take (too large, undecodable) ends
+            // the session with its status, after the answers before it.
+            Err(status) if !is_transport_failure(&status) => {
+                let _ = pending.send(Pending::Reject(agent_status(status))).await;
+                return;
+            }
             Err(status) => {
                 tracing::debug!(message = status.message(), "agent stream broke");
                 return;
@@ -394,14 +400,36 @@ async fn next_upstream(upstream: &mut Streaming<EnvResponse>) -> Result<Response
 /// Statuses the envserver chose pass through unchanged; a broken connection becomes
 /// UNAVAILABLE, which is what it means to the agent.
 fn upstream_status(status: Status) -> Status {
-    let transport_failure = matches!(
-        status.code(),
-        tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled
-    ) && std::error::Error::source(&status).is_some();
-    if transport_failure || status.code() == tonic::Code::Unavailable {
+    if is_transport_failure(&status) || status.code() == tonic::Code::Unavailable {
         Status::unavailable(format!(
             "upstream envserver unavailable: {}",
             status.message()
+        ))
+    } else {
+        agent_status(status)
+    }
+}
+
+/// A broken connection (tonic reports those with the transport error as the source), as
+/// opposed to a status about a message.
+fn is_transport_failure(status: &Status) -> bool {
+    matches!(
+        status.code(),
+        tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled
+    ) && std::error::Error::source(status).is_some()
+}
+
+/// tonic's codec refuses a message over the size limit with OUT_OF_RANGE ("… message length
+/// too large …"); gRPC's code for "larger than the configured limit" (and the envserver's) is
+/// RESOURCE_EXHAUSTED. Other statuses pass unchanged.
+fn agent_status(status: Status) -> Status {
+    if status.code() == tonic::Code::OutOfRange
+        && status.message().contains("message length too large")
+    {
+        Status::resource_exhausted(format!(
+            "{} (rewire's limit is {} MiB per message)",
+            status.message(),
+            rewire_client::MAX_MESSAGE_BYTES >> 20
         ))
     } else {
         status
