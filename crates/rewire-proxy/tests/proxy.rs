@@ -5,8 +5,11 @@ use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::{assert_serves, continuous, discrete, make, raw_session, reset};
 use rewire_client::{Actions, EnvSession, StepBatch};
-use rewire_proto::v1::{self as pb, env_client::EnvClient, env_request::Request};
+use rewire_proto::v1::{self as pb, env_request::Request};
 use rewire_proxy::{ActionRef, Passthrough, ProxyConfig, RewardHook, Rewrite, Transition};
 use rewire_testkit::EnvServer;
 use tokio::sync::oneshot;
@@ -186,66 +189,6 @@ async fn hook_sees_each_transition_with_final_obs_and_rewrites_rewards() {
         seen.iter().any(|tr| tr.6),
         "no episode ended: final_obs untested"
     );
-}
-
-/// Sends `requests` on one raw stream and returns the responses and the final status.
-async fn raw_session(endpoint: &str, requests: Vec<Request>) -> (usize, Option<tonic::Status>) {
-    let mut client = EnvClient::connect(endpoint.to_string()).await.unwrap();
-    let outbound = futures::stream::iter(
-        requests
-            .into_iter()
-            .map(|r| pb::EnvRequest { request: Some(r) }),
-    );
-    let mut inbound = match client.session(outbound).await {
-        Ok(response) => response.into_inner(),
-        Err(status) => return (0, Some(status)),
-    };
-    let mut answered = 0;
-    loop {
-        match inbound.message().await {
-            Ok(Some(_)) => answered += 1,
-            Ok(None) => return (answered, None),
-            Err(status) => return (answered, Some(status)),
-        }
-    }
-}
-
-/// A good session still gets all its answers from `endpoint`.
-async fn assert_serves(endpoint: &str) {
-    let (answered, status) = raw_session(
-        endpoint,
-        vec![make("CartPole-v1", 1), reset(), discrete(vec![1])],
-    )
-    .await;
-    assert!(
-        status.is_none(),
-        "a good session failed at {endpoint}: {status:?}"
-    );
-    assert_eq!(answered, 3, "a good session after bad input at {endpoint}");
-}
-
-fn make(env_id: &str, num_envs: u32) -> Request {
-    Request::Make(pb::Make {
-        env_id: env_id.into(),
-        num_envs,
-        kwargs: Default::default(),
-    })
-}
-
-fn reset() -> Request {
-    Request::Reset(pb::Reset { seed: Some(0) })
-}
-
-fn discrete(values: Vec<i64>) -> Request {
-    Request::Step(pb::Step {
-        actions: Some(pb::step::Actions::Discrete(pb::DiscreteActions { values })),
-    })
-}
-
-fn continuous(shape: Vec<u32>, data: Vec<f32>) -> Request {
-    Request::Step(pb::Step {
-        actions: Some(pb::step::Actions::Continuous(pb::Tensor { shape, data })),
-    })
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
