@@ -4,11 +4,12 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use rewire_learner::config::{Observer, UpdateMetrics};
 use rewire_learner::eval::{evaluate, EvalConfig, PhysicalTrigger};
 use rewire_learner::run::{run, AlgoConfig, RunSpec};
+use serde::{Deserialize, Serialize};
 
 #[derive(Parser)]
 #[command(
@@ -84,11 +85,21 @@ enum Command {
         algo: String,
     },
     /// Serve the Learner gRPC service.
-    Serve {
-        /// Address to listen on.
-        #[arg(long, default_value = "127.0.0.1:50071")]
-        listen: String,
-    },
+    Serve(ServeArgs),
+}
+
+/// The settings of `rewire-learner serve`: flags beat environment variables, which beat the
+/// --service-config file.
+#[derive(clap::Args, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ServeArgs {
+    /// TOML file of these settings, keys = long flag names in snake_case (`listen = "..."`).
+    /// Flags and environment variables beat it. (Not train's hyperparameter --config.)
+    #[arg(long, env = "REWIRE_LEARNER_SERVICE_CONFIG", value_name = "FILE")]
+    service_config: Option<PathBuf>,
+    /// Address to listen on.
+    #[arg(long, env = "REWIRE_LEARNER_LISTEN", default_value = "127.0.0.1:50071")]
+    listen: String,
 }
 
 struct Bar(ProgressBar);
@@ -113,7 +124,8 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    let matches = Cli::command().get_matches();
+    match Cli::from_arg_matches(&matches)?.command {
         Command::Train {
             endpoint,
             env,
@@ -196,9 +208,13 @@ fn main() -> anyhow::Result<()> {
             };
             print!("{text}");
         }
-        Command::Serve { listen } => {
+        Command::Serve(_) => {
+            let serve = matches
+                .subcommand_matches("serve")
+                .expect("the serve subcommand");
+            let args: ServeArgs = rewire_settings::from_matches(serve, "service_config")?;
             let runtime = tokio::runtime::Runtime::new()?;
-            runtime.block_on(rewire_learner::service::serve(&listen))?;
+            runtime.block_on(rewire_learner::service::serve(&args.listen))?;
         }
     }
     Ok(())

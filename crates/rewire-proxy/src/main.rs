@@ -6,15 +6,23 @@ use anyhow::Context;
 use clap::Parser;
 use rewire_attack::Method;
 use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
+use serde::{Deserialize, Serialize};
 
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// The rewire man-in-the-middle: serves the Env gRPC service to an agent and forwards it to an
 /// envserver, rewriting rewards on the way with a reward-poisoning attacker.
-#[derive(Debug, Parser)]
+///
+/// Every flag can also come from its environment variable or from the --config file.
+#[derive(Debug, Parser, Serialize, Deserialize)]
 #[command(version)]
+#[serde(deny_unknown_fields)]
 struct Args {
+    /// TOML file of these settings, keys = long flag names in snake_case (`audit_dir = "audit"`).
+    /// Flags and environment variables beat it; its relative paths start from its folder.
+    #[arg(long, env = "REWIRE_PROXY_CONFIG", value_name = "FILE")]
+    config: Option<PathBuf>,
     /// Address to serve the Env service on (port 0 picks a free port).
     #[arg(long, env = "REWIRE_PROXY_LISTEN", default_value = "127.0.0.1:50052")]
     listen: SocketAddr,
@@ -56,7 +64,7 @@ async fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    let args = Args::parse();
+    let args: Args = rewire_settings::parse("config")?;
     let loaded = match &args.attack_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
