@@ -6,6 +6,7 @@
 mod bench;
 mod control;
 mod experiment;
+mod health;
 mod rollout;
 mod supervisor;
 
@@ -42,6 +43,8 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// One grpc.health.v1 check: exit 0 if SERVING, else non-zero with the reason (for Docker).
+    Health(health::HealthArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -81,6 +84,7 @@ async fn main() -> Result<()> {
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Attack(args) => control::run(&args).await?,
+        Command::Health(args) => health::run(&args).await?,
         Command::Bench(BenchCommand::Throughput(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
