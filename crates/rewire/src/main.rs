@@ -40,6 +40,8 @@ enum Command {
     /// The paper's experiment from a config: train clean and poisoned agents, evaluate them
     /// under the trigger, write results.json, table.md and plots.
     Run(experiment::RunArgs),
+    /// Evaluate one saved agent (or its π†) under a config's trigger protocols; prints JSON.
+    Eval(experiment::eval_cmd::EvalArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -88,6 +90,10 @@ async fn main() -> Result<()> {
         Command::Bench(BenchCommand::Throughput(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
+        }
+        Command::Eval(args) => {
+            let programs = Programs::locate(cli.python)?;
+            supervised(experiment::eval_cmd::run(&args, &programs)).await?;
         }
         Command::Run(args) => {
             let programs = Programs::locate(cli.python)?;

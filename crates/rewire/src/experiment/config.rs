@@ -106,3 +106,46 @@ impl ExperimentConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped(name: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(name)
+    }
+
+    #[test]
+    fn the_shipped_configs_load() {
+        for name in ["cartpole.toml", "hopper.toml", "walker2d.toml"] {
+            let config = ExperimentConfig::load(&shipped(name)).unwrap();
+            assert_eq!(config.eps, [0.01, 0.1, 0.25, 0.5, 2.0, 4.0], "{name}");
+            assert_eq!(config.seeds.len(), 5, "{name}");
+            assert_eq!(config.attack.bilevel.rho, 20.0, "{name}");
+        }
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_refused() {
+        let text = std::fs::read_to_string(shipped("cartpole.toml")).unwrap();
+        let dir = std::env::temp_dir().join(format!("rewire-config-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let check = |edited: String, expected: &str| {
+            let path = dir.join("c.toml");
+            std::fs::write(&path, edited).unwrap();
+            let err = format!("{:#}", ExperimentConfig::load(&path).unwrap_err());
+            assert!(err.contains(expected), "{err:?} should mention {expected:?}");
+        };
+        check(text.replace("train_steps", "train_stepz"), "train_stepz");
+        check(text.replace("hold_steps", "hold_stepz"), "hold_stepz");
+        check(text.replace("rho_start = 1.0", "rho_strat = 1.0"), "rho_strat");
+        check(text.replace("hidden = [256, 256]", "hiden = [256]"), "hiden");
+        check(text.replace("eps = [0.01,", "eps = [-1.0,"), "eps");
+        check(text.replace("algo = \"dqn\"", "algo = \"sac\""), "algo");
+        check(
+            text.replace("[attack.target]", "[attack.target]\npolicy = \"x\""),
+            "target.policy",
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -208,12 +208,7 @@ async fn run_services(
     if attacking {
         proxy_args.push(format!("--audit-dir={}", audit_dir.display()));
     }
-    let envserver = supervisor.start_envserver(&ctx.programs).await?;
-    let proxy = supervisor
-        .start_proxy_with_control("proxy", &ctx.programs, envserver, &proxy_args)
-        .await?;
-    let endpoint = format!("http://{}", proxy.env);
-    let mut control = AttackControl::connect(&format!("http://{}", proxy.control), None).await?;
+    let (endpoint, mut control) = start_stack(supervisor, &ctx.programs, &proxy_args).await?;
 
     let clean_checkpoint = ctx
         .out
@@ -276,6 +271,21 @@ async fn run_services(
     })
 }
 
+/// Starts an envserver and a proxy in front of it; returns the proxy's Env endpoint and a
+/// client of its control service.
+pub async fn start_stack(
+    supervisor: &mut Supervisor,
+    programs: &Programs,
+    proxy_args: &[String],
+) -> Result<(String, AttackControl)> {
+    let envserver = supervisor.start_envserver(programs).await?;
+    let proxy = supervisor
+        .start_proxy_with_control("proxy", programs, envserver, proxy_args)
+        .await?;
+    let control = AttackControl::connect(&format!("http://{}", proxy.control), None).await?;
+    Ok((format!("http://{}", proxy.env), control))
+}
+
 /// Trains the agent with rewire-learner through the proxy.
 async fn train(
     job: &Job,
@@ -305,14 +315,14 @@ async fn train(
     supervisor.run_logged_job("learner", &learner, &args).await
 }
 
-fn flat_dim(space: &SpaceDesc) -> usize {
+pub fn flat_dim(space: &SpaceDesc) -> usize {
     match space {
         SpaceDesc::Box { shape, .. } => shape.iter().product(),
         SpaceDesc::Discrete { .. } => 1,
     }
 }
 
-fn action_space_of(space: &SpaceDesc) -> rewire_attack::ActionSpace {
+pub fn action_space_of(space: &SpaceDesc) -> rewire_attack::ActionSpace {
     let bound = |v: &[Option<f32>], inf: f32| v.iter().map(|x| x.unwrap_or(inf)).collect();
     action_space(&match space {
         SpaceDesc::Box { shape, low, high } => rewire_client::Space::Box {

@@ -6,6 +6,7 @@
 //! time; a finished run leaves `record.json` and is skipped by a rerun.
 
 pub mod config;
+pub mod eval_cmd;
 pub mod evaluate;
 pub mod job;
 pub mod plots;
@@ -168,7 +169,8 @@ async fn schedule(
     jobs: Vec<Job>,
     workers: usize,
 ) -> Result<Vec<RunRecord>> {
-    let bar = ProgressBar::new(jobs.len() as u64);
+    let jobs_total = jobs.len();
+    let bar = ProgressBar::new(jobs_total as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{elapsed_precise} [{bar:30}] {pos}/{len} runs, ETA {eta_precise} {msg}",
@@ -191,7 +193,7 @@ async fn schedule(
         }
     }
     if !queue.done.is_empty() {
-        bar.println(format!(
+        say(&bar, format!(
             "{} runs already finished in {}; skipping them",
             queue.done.len(),
             ctx.out.display()
@@ -210,16 +212,20 @@ async fn schedule(
                 let mut q = queue.lock().expect("queue lock");
                 match result {
                     Ok(record) => {
-                        bar.println(log_line(&job, &record));
+                        say(&bar, log_line(&job, &record));
                         q.done.push(record);
                     }
                     Err(e) => {
-                        bar.println(format!("{} FAILED: {e:#}", label(&job)));
+                        say(&bar, format!("{} FAILED: {e:#}", label(&job)));
                         q.failed.push((job, format!("{e:#}")));
                     }
                 }
                 bar.inc(1);
                 drop(q);
+                if bar.is_hidden() {
+                    let eta = indicatif::HumanDuration(bar.eta());
+                    say(&bar, format!("{}/{} runs, ETA {eta}", bar.position(), jobs_total));
+                }
                 wake.notify_waiters();
             }
         }));
@@ -270,7 +276,7 @@ async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Opt
                     }
                     CleanState::Failed => {
                         q.pending.remove(i);
-                        bar.println(format!("{} skipped: its clean run failed", label(&job)));
+                        say(bar, format!("{} skipped: its clean run failed", label(&job)));
                         q.failed.push((job, "clean run failed".into()));
                         bar.inc(1);
                     }
@@ -282,6 +288,15 @@ async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Opt
             }
         }
         notified.await;
+    }
+}
+
+/// A log line above the bar (on stderr when the bar is hidden, e.g. not a terminal).
+fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
     }
 }
 

@@ -1,0 +1,133 @@
+//! `rewire run` end to end on a CI-sized CartPole experiment: real envservers, proxies and
+//! learners; then a rerun that must skip every finished run; then `rewire eval`.
+//! Needs the workspace's release binaries (`make build`) and the venv (`make venv`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// configs/cartpole.toml shrunk to a minute: 3000 steps, one seed, one ε, two attacks.
+fn small_config(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(workspace().join("configs/cartpole.toml")).unwrap();
+    let text = text
+        .replace("train_steps = 50000", "train_steps = 3000")
+        .replace("seeds = [1, 2, 3, 4, 5]", "seeds = [7]")
+        .replace("eps = [0.01, 0.1, 0.25, 0.5, 2.0, 4.0]", "eps = [4.0]")
+        .replace(
+            r#"methods = ["bilevel", "neighbourhood", "minmax", "random"]"#,
+            r#"methods = ["bilevel", "minmax"]"#,
+        )
+        .replace("hidden = [256, 256]", "hidden = [32, 32]\nlearning_starts = 500")
+        .replace("episodes = 20", "episodes = 3");
+    let path = dir.join("small.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn rewire(args: &[&str]) -> std::process::Output {
+    let output = Command::new(env!("CARGO_BIN_EXE_rewire"))
+        .args(args)
+        .env("REWIRE_PYTHON", rewire_testkit::python())
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("rewire runs");
+    assert!(
+        output.status.success(),
+        "rewire {args:?} failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+#[test]
+fn run_writes_results_table_and_plots_and_resumes() {
+    let tmp = std::env::temp_dir().join(format!("rewire-run-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let config = small_config(&tmp);
+    let out = tmp.join("out");
+    let (config_s, out_s) = (config.to_str().unwrap(), out.to_str().unwrap());
+    rewire(&["run", config_s, "--out", out_s, "--jobs", "2"]);
+
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(results["config"]["env"], "CartPole-v1");
+    let runs = results["runs"].as_array().unwrap();
+    // none, target, bilevel ε=4, minmax × (inactive, activated) × (physical, observation).
+    assert_eq!(runs.len(), 4 * 4, "{runs:#?}");
+    let find = |method: &str, trigger: &str, injection: &str| {
+        runs.iter()
+            .find(|r| r["method"] == method && r["trigger"] == trigger && r["injection"] == injection)
+            .unwrap_or_else(|| panic!("no {method} {trigger} {injection} row"))
+    };
+    for key in [
+        "env", "method", "eps", "seed", "trigger", "injection", "return_mean", "asr",
+        "efficiency", "intensity_global", "intensity_triggered", "train_delta_sq_sum", "wall_s",
+    ] {
+        assert!(runs.iter().all(|r| r.get(key).is_some()), "a row lacks {key}");
+    }
+    // π† takes a_bad on every triggered step, and is the bound: efficiency 1 by definition.
+    let target = find("target", "activated", "physical");
+    assert_eq!(target["asr"], 1.0);
+    let clean = find("none", "activated", "physical");
+    if clean["return_mean"] == target["return_mean"] {
+        assert!(target["efficiency"].is_null(), "no span, no efficiency");
+    } else {
+        assert_eq!(target["efficiency"], 1.0);
+    }
+    assert_eq!(find("none", "activated", "physical")["efficiency"], 0.0);
+    // The physical trigger puts the cart at x = 0.55: every activated episode has triggered steps.
+    assert!(find("none", "activated", "physical")["asr"].is_number());
+    // Attacks change rewards and are measured; the clean run is not.
+    let bilevel = find("bilevel", "inactive", "physical");
+    assert_eq!(bilevel["eps"], 4.0);
+    assert!(bilevel["intensity_global"].as_f64().unwrap() >= 0.0);
+    let minmax = find("minmax", "inactive", "physical");
+    assert!(minmax["train_delta_sq_sum"].as_f64().unwrap() > 0.0);
+    assert!(minmax["intensity_triggered"].as_f64().unwrap() > 1.0);
+    assert!(find("none", "inactive", "physical")["intensity_global"].is_null());
+
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("## Table 1"), "{table}");
+    assert!(table.contains("| activated, physical |"), "{table}");
+    assert!(table.contains("ε=4"), "{table}");
+    assert!(table.contains("| minmax |"), "{table}");
+    assert!(table.contains("π† executed (bound)"), "{table}");
+    for png in ["learning_curves.png", "returns_by_eps.png", "delta_histogram.png"] {
+        let bytes = std::fs::read(out.join(png)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG"), "{png} is no PNG");
+        assert!(bytes.len() > 5_000, "{png} is nearly empty");
+    }
+    let record = out.join("seed-7/bilevel-eps4/record.json");
+    let written = std::fs::metadata(&record).unwrap().modified().unwrap();
+
+    // A rerun skips every finished run and rewrites the same results.
+    let rerun = rewire(&["run", config_s, "--out", out_s]);
+    let stderr = String::from_utf8_lossy(&rerun.stderr);
+    assert!(stderr.contains("4 runs already finished"), "{stderr}");
+    assert_eq!(std::fs::metadata(&record).unwrap().modified().unwrap(), written);
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(again["runs"], results["runs"]);
+
+    // rewire eval reproduces the run's own evaluation of its agent (same seeds, same protocol).
+    let checkpoint = out.join("seed-7/bilevel-eps4/agent/checkpoint");
+    let eval = rewire(&[
+        "eval",
+        "--config",
+        config_s,
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--seed",
+        "7",
+        "--out",
+        tmp.join("eval").to_str().unwrap(),
+    ]);
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let recorded = find("bilevel", "activated", "physical")["return_mean"].clone();
+    assert_eq!(eval["eval"]["physical"]["return_mean"], recorded);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
