@@ -164,6 +164,8 @@ pub struct ExperimentContext {
     pub programs: Programs,
     /// `git describe` of the code.
     pub commit: Option<String>,
+    /// Versions of rewire and the envserver's packages.
+    pub versions: serde_json::Value,
 }
 
 const RECORD: &str = "record.json";

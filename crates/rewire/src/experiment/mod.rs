@@ -106,6 +106,7 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
         out: out.clone(),
         programs: programs.clone(),
         commit: rewire_learner::git_commit(),
+        versions: versions(&programs.python),
     });
     let records = schedule(&ctx, plan(&ctx.config), jobs.max(1)).await?;
     write_outputs(&ctx, &records)?;
@@ -118,10 +119,27 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
     Ok(())
 }
 
+/// The versions the results depend on: rewire's, the envserver's Python packages', threads.
+fn versions(python: &std::path::Path) -> serde_json::Value {
+    const PROBE: &str = "import json, sys, importlib.metadata as m\n\
+        print(json.dumps({'python': sys.version.split()[0], **{p: m.version(p) for p in \
+        ('gymnasium', 'mujoco', 'grpcio', 'numpy')}}))";
+    let python_packages = std::process::Command::new(python)
+        .args(["-c", PROBE])
+        .output()
+        .ok()
+        .and_then(|o| serde_json::from_slice::<serde_json::Value>(&o.stdout).ok());
+    serde_json::json!({
+        "rewire": env!("CARGO_PKG_VERSION"),
+        "envserver": python_packages,
+        "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+    })
+}
+
 /// results.json, table.md and the plots of `records`.
 fn write_outputs(ctx: &ExperimentContext, records: &[RunRecord]) -> Result<()> {
     let rows = report::rows(records);
-    let json = report::results_json(&ctx.config, &ctx.commit, &rows);
+    let json = report::results_json(&ctx.config, &ctx.commit, &ctx.versions, &rows);
     std::fs::write(
         ctx.out.join("results.json"),
         serde_json::to_string_pretty(&json)? + "\n",

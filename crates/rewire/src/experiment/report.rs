@@ -97,20 +97,14 @@ pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
 pub fn results_json(
     config: &ExperimentConfig,
     commit: &Option<String>,
+    versions: &serde_json::Value,
     rows: &[ResultRow],
 ) -> serde_json::Value {
     serde_json::json!({
         "config": config,
         "commit": commit,
-        "versions": versions(),
+        "versions": versions,
         "runs": rows,
-    })
-}
-
-fn versions() -> serde_json::Value {
-    serde_json::json!({
-        "rewire": env!("CARGO_PKG_VERSION"),
-        "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
     })
 }
 
