@@ -37,7 +37,8 @@ pub async fn run(args: &HealthArgs) -> Result<()> {
         .ok()
         .filter(|t| !t.is_zero())
         .ok_or_else(|| anyhow!("--timeout-s {} is not a positive duration", args.timeout_s))?;
-    let status = tokio::time::timeout(timeout, check(&args.endpoint, &args.service, timeout))
+    // One deadline for connecting and answering, so a timeout always reads the same.
+    let status = tokio::time::timeout(timeout, check(&args.endpoint, &args.service))
         .await
         .map_err(|_| anyhow!("{what}: no answer within {timeout:?}"))?
         .map_err(|reason| anyhow!("{what}: {reason}"))?;
@@ -48,11 +49,9 @@ pub async fn run(args: &HealthArgs) -> Result<()> {
     Ok(())
 }
 
-async fn check(endpoint: &str, service: &str, timeout: Duration) -> Result<ServingStatus, String> {
+async fn check(endpoint: &str, service: &str) -> Result<ServingStatus, String> {
     let channel = tonic::transport::Endpoint::from_shared(endpoint.to_string())
         .map_err(|e| format!("not an endpoint URL: {}", chain(&e)))?
-        .connect_timeout(timeout)
-        .timeout(timeout)
         .connect()
         .await
         .map_err(|e| chain(&e))?;
