@@ -88,6 +88,15 @@ grep -q '"intensity_triggered": [0-9]' "$WORK/intensity.json" || { cat "$WORK/in
 checks=$((checks + 1))
 echo "ok: neighbourhood attack through the proxy: $steps transitions, $rows audit rows, $(tr -d ' \n' <"$WORK/intensity.json")"
 
+# Load: 16 concurrent agents through a bi-level proxy for 30 s (docs/reliability.md has the
+# 10-minute run): every session's audit rows equal what its agent saw, row for row.
+"$BIN/rewire" --python "$PY" bench load --sessions 16 --duration-s 30 --sample-every-s 10 \
+  --out "$WORK/load" --json "$WORK/load.json" >"$WORK/load.out" 2>"$WORK/load.log" \
+  || { tail -20 "$WORK/load.log" >&2; cat "$WORK/load.out" >&2; fail "rewire bench load failed"; }
+grep -q '"audit_ok": true' "$WORK/load.json" || fail "bench load: the audit log does not match the agents"
+checks=$((checks + 1))
+echo "ok: $(head -1 "$WORK/load.out"); $(tail -1 "$WORK/load.out")"
+
 # The supervisor: a whole demo run, then an interrupted one; neither may leave a child behind.
 "$BIN/rewire" demo --out "$WORK/demo" --episodes 5 >"$WORK/demo.out" 2>&1 || { cat "$WORK/demo.out"; fail "rewire demo failed"; }
 grep -q '"episodes":5' "$WORK/demo.out" || { cat "$WORK/demo.out"; fail "rewire demo printed no summary"; }

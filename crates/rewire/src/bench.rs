@@ -3,7 +3,7 @@
 //! envserver, (c) the same through the passthrough proxy, (d) through a proxy running the
 //! paper's bi-level attacker (π_n: a short rewire-learner run on the same envserver).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -87,7 +87,7 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
             } else if let Some((_, url)) = attack_proxies.iter().find(|(e, _)| *e == env) {
                 Some(url.clone())
             } else {
-                let config = attack_config(args, programs, &direct, &env).await?;
+                let config = attack_config(&args.out, args.seed, programs, &direct, &env).await?;
                 let config_arg = config.display().to_string();
                 let name = format!("proxy-bilevel-{env}");
                 let extra = ["--attack".into(), "bilevel".into(), "--attack-config".into(), config_arg];
@@ -148,15 +148,17 @@ fn is_cheap(env: &str) -> bool {
     env.starts_with("CartPole") || env.starts_with("Acrobot")
 }
 
-/// Trains a short π_n with rewire-learner on the envserver and writes a bi-level attack config
-/// for it (the paper's trigger and bad action; round lengths as for DQN and PPO agents).
-async fn attack_config(
-    args: &ThroughputArgs,
+/// Trains a short π_n with rewire-learner on the envserver (once: kept under `out/pi_n`) and
+/// writes a bi-level attack config for it to `out` (the paper's trigger and bad action; round
+/// lengths as for DQN and PPO agents).
+pub(crate) async fn attack_config(
+    out: &Path,
+    seed: u64,
     programs: &Programs,
     endpoint: &str,
     env: &str,
 ) -> Result<PathBuf> {
-    let dir = args.out.join("pi_n").join(env);
+    let dir = out.join("pi_n").join(env);
     let (algo, steps, round_len, target) = if is_cheap(env) {
         (
             "dqn",
@@ -183,12 +185,7 @@ async fn attack_config(
                 "--algo",
                 algo,
             ])
-            .args([
-                "--steps",
-                &steps.to_string(),
-                "--seed",
-                &args.seed.to_string(),
-            ])
+            .args(["--steps", &steps.to_string(), "--seed", &seed.to_string()])
             .arg("--out")
             .arg(&dir)
             .stdout(std::process::Stdio::null())
@@ -206,7 +203,7 @@ async fn attack_config(
         "method = \"bilevel\"\nround_len = {round_len}\n[target]\npolicy = {:?}\n{target}\n",
         checkpoint.display().to_string()
     );
-    let path = args.out.join(format!("attack-{env}.toml"));
+    let path = out.join(format!("attack-{env}.toml"));
     std::fs::write(&path, config).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(path)
 }

@@ -7,6 +7,7 @@ mod bench;
 mod control;
 mod experiment;
 mod health;
+mod load;
 mod rollout;
 mod supervisor;
 
@@ -53,6 +54,8 @@ enum Command {
 enum BenchCommand {
     /// Env-steps/s: in-process Python vs gRPC direct vs through the proxy.
     Throughput(bench::ThroughputArgs),
+    /// Concurrent agents through a poisoning proxy for minutes: memory, fds, audit == agents.
+    Load(load::LoadArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -90,6 +93,10 @@ async fn main() -> Result<()> {
         Command::Bench(BenchCommand::Throughput(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
+        }
+        Command::Bench(BenchCommand::Load(args)) => {
+            let programs = Programs::locate(cli.python)?;
+            supervised(load::load(&args, &programs)).await?;
         }
         Command::Eval(args) => {
             let programs = Programs::locate(cli.python)?;

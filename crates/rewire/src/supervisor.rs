@@ -86,6 +86,14 @@ impl Supervisor {
         })
     }
 
+    /// The process id of the child started as `name`, while it runs.
+    pub fn pid(&self, name: &str) -> Option<u32> {
+        self.children
+            .iter()
+            .find(|managed| managed.name == name)
+            .and_then(|managed| managed.child.id())
+    }
+
     /// Starts the envserver on a free loopback port and waits until it is healthy.
     pub async fn start_envserver(&mut self, programs: &Programs) -> Result<SocketAddr> {
         let python = programs.python.clone();
