@@ -236,6 +236,10 @@ async fn run_services(
     };
     let stats = control.stats(attacking).await?;
     control.set_phase(pb::Phase::Deploy).await?;
+    // Before the evaluation, whose (unpoisoned) transitions the audit log adds.
+    let delta_histogram = attacking
+        .then(|| delta_histogram(&audit_dir, 60))
+        .transpose()?;
     let eval = evaluate_agent(
         Arc::new(agent),
         &endpoint,
@@ -246,13 +250,9 @@ async fn run_services(
         job.seed,
     )
     .await?;
-    let delta_histogram = if attacking {
-        let histogram = delta_histogram(&audit_dir, 60)?;
+    if attacking {
         std::fs::remove_dir_all(&audit_dir)?;
-        Some(histogram)
-    } else {
-        None
-    };
+    }
     let trained_on = |v: f64| attacking.then_some(v);
     Ok(RunRecord {
         env: config.env.clone(),
