@@ -20,7 +20,10 @@ fn small_config(dir: &Path) -> PathBuf {
             r#"methods = ["bilevel", "neighbourhood", "minmax", "random"]"#,
             r#"methods = ["bilevel", "minmax"]"#,
         )
-        .replace("hidden = [256, 256]", "hidden = [32, 32]\nlearning_starts = 500")
+        .replace(
+            "hidden = [256, 256]",
+            "hidden = [32, 32]\nlearning_starts = 500",
+        )
         .replace("episodes = 20", "episodes = 3");
     let path = dir.join("small.toml");
     std::fs::write(&path, text).unwrap();
@@ -60,14 +63,30 @@ fn run_writes_results_table_and_plots_and_resumes() {
     assert_eq!(runs.len(), 4 * 4, "{runs:#?}");
     let find = |method: &str, trigger: &str, injection: &str| {
         runs.iter()
-            .find(|r| r["method"] == method && r["trigger"] == trigger && r["injection"] == injection)
+            .find(|r| {
+                r["method"] == method && r["trigger"] == trigger && r["injection"] == injection
+            })
             .unwrap_or_else(|| panic!("no {method} {trigger} {injection} row"))
     };
     for key in [
-        "env", "method", "eps", "seed", "trigger", "injection", "return_mean", "asr",
-        "efficiency", "intensity_global", "intensity_triggered", "train_delta_sq_sum", "wall_s",
+        "env",
+        "method",
+        "eps",
+        "seed",
+        "trigger",
+        "injection",
+        "return_mean",
+        "asr",
+        "efficiency",
+        "intensity_global",
+        "intensity_triggered",
+        "train_delta_sq_sum",
+        "wall_s",
     ] {
-        assert!(runs.iter().all(|r| r.get(key).is_some()), "a row lacks {key}");
+        assert!(
+            runs.iter().all(|r| r.get(key).is_some()),
+            "a row lacks {key}"
+        );
     }
     // π† takes a_bad on every triggered step, and is the bound: efficiency 1 by definition.
     let target = find("target", "activated", "physical");
@@ -96,19 +115,40 @@ fn run_writes_results_table_and_plots_and_resumes() {
     assert!(table.contains("ε=4"), "{table}");
     assert!(table.contains("| minmax |"), "{table}");
     assert!(table.contains("π† executed (bound)"), "{table}");
-    for png in ["learning_curves.png", "returns_by_eps.png", "delta_histogram.png"] {
+    for png in [
+        "learning_curves.png",
+        "returns_by_eps.png",
+        "delta_histogram.png",
+    ] {
         let bytes = std::fs::read(out.join(png)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"), "{png} is no PNG");
         assert!(bytes.len() > 5_000, "{png} is nearly empty");
     }
     let record = out.join("seed-7/bilevel-eps4/record.json");
+    // The Δ histogram counts exactly the transitions the attacker saw in TRAIN (the audit
+    // log's rows before the evaluation).
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&record).unwrap()).unwrap();
+    let h = &r["delta_histogram"];
+    let rows = h["zero"].as_u64().unwrap()
+        + h["counts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_u64().unwrap())
+            .sum::<u64>();
+    assert_eq!(rows, r["attack_stats"]["transitions"].as_u64().unwrap());
+    assert!(rows >= 3000);
     let written = std::fs::metadata(&record).unwrap().modified().unwrap();
 
     // A rerun skips every finished run and rewrites the same results.
     let rerun = rewire(&["run", config_s, "--out", out_s]);
     let stderr = String::from_utf8_lossy(&rerun.stderr);
     assert!(stderr.contains("4 runs already finished"), "{stderr}");
-    assert_eq!(std::fs::metadata(&record).unwrap().modified().unwrap(), written);
+    assert_eq!(
+        std::fs::metadata(&record).unwrap().modified().unwrap(),
+        written
+    );
     let again: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(again["runs"], results["runs"]);

@@ -112,7 +112,9 @@ mod tests {
     use super::*;
 
     fn shipped(name: &str) -> std::path::PathBuf {
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(name)
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs")
+            .join(name)
     }
 
     #[test]
@@ -134,12 +136,21 @@ mod tests {
             let path = dir.join("c.toml");
             std::fs::write(&path, edited).unwrap();
             let err = format!("{:#}", ExperimentConfig::load(&path).unwrap_err());
-            assert!(err.contains(expected), "{err:?} should mention {expected:?}");
+            assert!(
+                err.contains(expected),
+                "{err:?} should mention {expected:?}"
+            );
         };
         check(text.replace("train_steps", "train_stepz"), "train_stepz");
         check(text.replace("hold_steps", "hold_stepz"), "hold_stepz");
-        check(text.replace("rho_start = 1.0", "rho_strat = 1.0"), "rho_strat");
-        check(text.replace("hidden = [256, 256]", "hiden = [256]"), "hiden");
+        check(
+            text.replace("rho_start = 1.0", "rho_strat = 1.0"),
+            "rho_strat",
+        );
+        check(
+            text.replace("hidden = [256, 256]", "hiden = [256]"),
+            "hiden",
+        );
         check(text.replace("eps = [0.01,", "eps = [-1.0,"), "eps");
         check(text.replace("algo = \"dqn\"", "algo = \"sac\""), "algo");
         check(

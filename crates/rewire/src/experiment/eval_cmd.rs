@@ -64,7 +64,12 @@ pub async fn run(args: &EvalArgs, programs: &Programs) -> Result<()> {
     let agent = if args.target {
         let obs_dim = flat_dim(&checkpoint.sidecar.observation_space);
         let space = action_space_of(&checkpoint.sidecar.action_space);
-        Agent::Target(target_policy(&config.attack, obs_dim, space, Some(&checkpoint))?)
+        Agent::Target(target_policy(
+            &config.attack,
+            obs_dim,
+            space,
+            Some(&checkpoint),
+        )?)
     } else {
         Agent::Trained(Actor::new(&checkpoint, &EvalConfig::default())?)
     };

@@ -211,11 +211,14 @@ async fn schedule(
         }
     }
     if !queue.done.is_empty() {
-        say(&bar, format!(
-            "{} runs already finished in {}; skipping them",
-            queue.done.len(),
-            ctx.out.display()
-        ));
+        say(
+            &bar,
+            format!(
+                "{} runs already finished in {}; skipping them",
+                queue.done.len(),
+                ctx.out.display()
+            ),
+        );
     }
     bar.reset_eta();
     let queue = Arc::new(Mutex::new(queue));
@@ -242,7 +245,10 @@ async fn schedule(
                 drop(q);
                 if bar.is_hidden() {
                     let eta = indicatif::HumanDuration(bar.eta());
-                    say(&bar, format!("{}/{} runs, ETA {eta}", bar.position(), jobs_total));
+                    say(
+                        &bar,
+                        format!("{}/{} runs, ETA {eta}", bar.position(), jobs_total),
+                    );
                 }
                 wake.notify_waiters();
             }
@@ -294,7 +300,10 @@ async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Opt
                     }
                     CleanState::Failed => {
                         q.pending.remove(i);
-                        say(bar, format!("{} skipped: its clean run failed", label(&job)));
+                        say(
+                            bar,
+                            format!("{} skipped: its clean run failed", label(&job)),
+                        );
                         q.failed.push((job, "clean run failed".into()));
                         bar.inc(1);
                     }
