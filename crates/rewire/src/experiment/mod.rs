@@ -138,6 +138,11 @@ fn versions(python: &std::path::Path) -> serde_json::Value {
 
 /// results.json, table.md and the plots of `records`.
 fn write_outputs(ctx: &ExperimentContext, records: &[RunRecord]) -> Result<()> {
+    // Plan order, not completion order: a rerun writes the same files.
+    let planned = plan(&ctx.config);
+    let mut records = records.to_vec();
+    records.sort_by_key(|r| planned.iter().position(|j| *j == r.job()));
+    let records = &records[..];
     let rows = report::rows(records);
     let json = report::results_json(&ctx.config, &ctx.commit, &ctx.versions, &rows);
     std::fs::write(
