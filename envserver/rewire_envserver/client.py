@@ -119,6 +119,9 @@ class Session:
     def cancel(self) -> None:
         """Cancels the stream as a vanished client would."""
         self._call.cancel()
+        # gRPC's thread that consumes the request iterator waits on the queue until it ends:
+        # without this, every cancelled session would leave that thread behind.
+        self._requests.put(_END)
 
     def __enter__(self) -> Session:
         return self

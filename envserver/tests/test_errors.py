@@ -275,6 +275,27 @@ def test_ended_streams_free_their_envs(server, channel):
     assert wait_until(lambda: servicer.active_sessions == 0 and servicer.active_envs == 0)
 
 
+def test_cancelled_client_sessions_leave_no_threads_behind(channel):
+    """Session.cancel also ends gRPC's request-consumer thread (it waited on the queue forever:
+    one thread and ~50 KiB per cancelled session in the client's process)."""
+    import threading
+    import time
+
+    def cycles(n):
+        for _ in range(n):
+            s = Session(channel)
+            s.make("CartPole-v1", num_envs=1)
+            s.cancel()
+
+    cycles(2)  # the server's Make workers start on first use
+    time.sleep(0.2)
+    before = threading.active_count()
+    cycles(20)
+    assert wait_until(lambda: threading.active_count() <= before), [
+        t.name for t in threading.enumerate()
+    ]
+
+
 def test_client_gone_during_make_frees_the_envs(server, channel):
     servicer = server.servicer
     assert wait_until(lambda: servicer.active_sessions == 0)
