@@ -49,6 +49,30 @@
 //!   `rho_ramp_rounds` rounds, constant afterwards.
 //! - Per round: `epochs` gradient steps (Algorithm 1: one), each recomputing the targets.
 //!
+//! # The stabilised variant (`q_update = "td"`, `applied = "closed_form"`, `replay`)
+//!
+//! Against a real DQN agent, eqs. 6–7 with the paper's step sizes never fit Q̄ (Δ stays a
+//! uniform reward cut, no backdoor), and faster steps make Q̄ diverge: eq. 7 is a residual
+//! gradient, which chases its own bootstrap (docs/attack.md). The variant keeps the
+//! objective and changes how it is optimised:
+//!
+//! - Q̄ takes semi-gradient steps of `½ Σ (Q̄(s,a) − r − γ Q̄⁻(s',π†(s')))² + ρ_k/2 Σ_s
+//!   Σ_{ã≠π†(s)} Φ(Q̄(s,ã) + ε − Q̄(s,π†(s)))²`, with Q̄⁻ the round's frozen copy (DQN's target
+//!   network) and the penalty differentiated through both sides of every margin of every
+//!   sampled state. Its fixed point is the TD solution of π† under `r − ρ_k·pen`: the
+//!   reward changes only where a margin is violated. On the tabular MDPs of
+//!   `tests/tabular.rs` it lands within 1.06× of the exact minimum norm.
+//! - The agent gets the lower level's closed form itself, `Δ*(s,a,s') = Q̄(s,a) − r −
+//!   γ Q̄(s',π†(s'))` on the observed s' (Q̄ as of the last round), not the regression Δθ.
+//!   Along any trajectory the poisoned return then telescopes to Q̄(s₀,a₀) minus the
+//!   discounted gaps `Q̄(s,π†(s)) − Q̄(s,a)` of the agent's deviations from π†: π† is
+//!   optimal wherever Q̄'s margins hold, however well Q̄ fits the clean values (the fit
+//!   only sets the size of Δ). Δθ still regresses on eq. 5 and is what the intensity
+//!   measurement (which has no s') evaluates.
+//! - With `replay` > 0 the attacker keeps the last transitions across rounds and every step
+//!   is on a uniform minibatch of them, so the rare triggered states are not forgotten
+//!   between the rounds that visit them. The replay is part of a snapshot.
+//!
 //! # Actions
 //!
 //! Discrete: both networks map s to one output per action. Continuous: both map
@@ -75,7 +99,7 @@ use rewire_nn::Mlp;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
-use crate::config::{Alternatives, BilevelConfig, Optimizer};
+use crate::config::{Alternatives, Applied, BilevelConfig, Optimizer, QUpdate};
 use crate::stats::{RoundReport, Stats};
 use crate::target::{ActionSpace, Bins, TargetPolicy};
 use crate::{
@@ -91,6 +115,8 @@ const QBAR_PREFIX: &str = "qbar";
 /// Snapshot tensor name prefixes of Adam's first and second moments.
 const ADAM_M: &str = "adam.m.";
 const ADAM_V: &str = "adam.v.";
+/// Snapshot tensor name prefix of the replay.
+const REPLAY: &str = "replay.";
 
 enum Opt {
     Sgd(SGD),
@@ -269,6 +295,113 @@ impl Buffer {
             true
         }
     }
+
+    /// Stores row `i` of `src` (used to fill the replay and to draw minibatches).
+    fn push_row(&mut self, src: &Buffer, i: usize, obs_dim: usize, act_dim: usize) -> bool {
+        let obs = &src.obs[i * obs_dim..(i + 1) * obs_dim];
+        let next_obs = &src.next_obs[i * obs_dim..(i + 1) * obs_dim];
+        let cont = &src.action[i * act_dim..(i + 1) * act_dim];
+        let action = if act_dim > 0 {
+            ActionRef::Continuous(cont)
+        } else {
+            ActionRef::Discrete(0)
+        };
+        let t = TransitionRef {
+            obs,
+            action,
+            reward: src.reward[i] as f64,
+            next_obs,
+            terminated: src.terminated[i],
+            truncated: false,
+        };
+        self.push(&t, Some(src.action_idx[i] as usize), obs_dim, act_dim)
+    }
+
+    /// The contents as snapshot tensors named `replay.*` (rows in storage order).
+    fn save(
+        &self,
+        obs_dim: usize,
+        act_dim: usize,
+        tensors: &mut Vec<(String, Tensor)>,
+    ) -> Result<()> {
+        let dev = Device::Cpu;
+        let n = self.len;
+        let flags = |v: &[bool]| {
+            v.iter()
+                .map(|b| f32::from(u8::from(*b)))
+                .collect::<Vec<_>>()
+        };
+        let idx: Vec<f32> = self.action_idx.iter().map(|a| *a as f32).collect();
+        tensors.push((
+            format!("{REPLAY}obs"),
+            Tensor::from_slice(&self.obs, (n, obs_dim), &dev)?,
+        ));
+        tensors.push((
+            format!("{REPLAY}next_obs"),
+            Tensor::from_slice(&self.next_obs, (n, obs_dim), &dev)?,
+        ));
+        tensors.push((
+            format!("{REPLAY}action"),
+            Tensor::from_slice(&self.action, (n, act_dim), &dev)?,
+        ));
+        tensors.push((
+            format!("{REPLAY}action_idx"),
+            Tensor::from_vec(idx, n, &dev)?,
+        ));
+        tensors.push((
+            format!("{REPLAY}reward"),
+            Tensor::from_slice(&self.reward, n, &dev)?,
+        ));
+        tensors.push((
+            format!("{REPLAY}terminated"),
+            Tensor::from_vec(flags(&self.terminated), n, &dev)?,
+        ));
+        Ok(())
+    }
+
+    /// The buffer [`Buffer::save`] wrote, with capacity `cap` and ring position `head`.
+    fn load(
+        tensors: &HashMap<String, Tensor>,
+        cap: usize,
+        head: usize,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Self> {
+        let get = |name: &str| -> Result<Vec<f32>> {
+            let key = format!("{REPLAY}{name}");
+            let t = tensors
+                .get(&key)
+                .ok_or_else(|| Error::Snapshot(format!("missing tensor {key}")))?;
+            Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let reward = get("reward")?;
+        let n = reward.len();
+        let (obs, next_obs, action) = (get("obs")?, get("next_obs")?, get("action")?);
+        let (action_idx, terminated) = (get("action_idx")?, get("terminated")?);
+        if n > cap
+            || head >= cap.max(1)
+            || obs.len() != n * obs_dim
+            || next_obs.len() != n * obs_dim
+            || action.len() != n * act_dim
+            || action_idx.len() != n
+            || terminated.len() != n
+        {
+            return Err(Error::Snapshot(format!(
+                "the replay does not fit this attacker ({n} rows, capacity {cap})"
+            )));
+        }
+        Ok(Buffer {
+            cap,
+            len: n,
+            head,
+            obs,
+            next_obs,
+            action_idx: action_idx.iter().map(|a| *a as u32).collect(),
+            action,
+            reward,
+            terminated: terminated.iter().map(|t| *t != 0.0).collect(),
+        })
+    }
 }
 
 /// Per-transition terms of one step (eqs. 5–7), as plain numbers.
@@ -355,8 +488,11 @@ struct RoundData {
     a_idx: Option<(Tensor, Tensor, Tensor)>,
     a_idx_v: Vec<usize>,
     pi_idx_v: Vec<usize>,
+    /// Discrete: π†(s'_i).
+    pi_next_v: Vec<usize>,
     matched: Vec<bool>,
-    /// Continuous: inputs [s_i, ã] of the alternatives of matched transitions, and offsets.
+    /// Continuous: inputs [s_i, ã] of the alternatives of matched transitions (of every
+    /// transition with `q_update = "td"`), and offsets.
     x_alt: Option<Tensor>,
     alt_off: Vec<usize>,
     reward: Vec<f32>,
@@ -374,17 +510,23 @@ struct State {
     /// (restored, Adam then starts with fresh moments).
     #[serde(default)]
     adam_steps: Option<[i32; 2]>,
+    /// The replay's ring position (its rows are tensors; absent without a replay).
+    #[serde(default)]
+    replay_head: usize,
 }
 
 /// The bi-level attacker.
 pub struct Bilevel {
     cfg: BilevelConfig,
+    gamma: f64,
     target: TargetPolicy,
     obs_dim: usize,
     act_dim: usize,
     kind: Kind,
     /// The hot path's copy of Δθ.
     delta_plain: PlainMlp,
+    /// The hot path's copy of Q̄ (as of the last round), for `applied = "closed_form"`.
+    q_plain: PlainMlp,
     buf: Buffer,
     /// The buffer the next round is recorded into when a job takes `buf` (returned by it).
     spare: Buffer,
@@ -411,6 +553,8 @@ struct Learner {
     opt_delta: Opt,
     opt_q: Opt,
     rng: ChaCha8Rng,
+    /// The last `cfg.replay` transitions (empty without a replay).
+    replay: Buffer,
 }
 
 /// A bilevel round update off the hot path (see [`crate::RoundJob`]).
@@ -426,8 +570,8 @@ struct BilevelDone {
     learner: Box<Learner>,
     /// The round's buffer, emptied (reused for the round after next).
     buf: Buffer,
-    /// The report and the new hot-path Δθ (`None` for an empty round).
-    result: Result<(RoundReport, Option<PlainMlp>)>,
+    /// The report and the new hot-path Δθ and Q̄ (`None` for an empty round).
+    result: Result<(RoundReport, Option<(PlainMlp, PlainMlp)>)>,
 }
 
 impl crate::RoundJob for BilevelJob {
@@ -571,6 +715,7 @@ impl Bilevel {
         init_net(&delta_vars, DELTA_PREFIX, &delta_net, &mut rng)?;
         init_net(&q_vars, QBAR_PREFIX, &q_net, &mut rng)?;
         let delta_plain = delta_net.snapshot()?;
+        let q_plain = q_net.snapshot()?;
         let warm = cfg.warmup_rounds > 0;
         let opt_delta = Opt::new(cfg.optimizer, delta_vars.all_vars(), cfg.alpha)?;
         let opt_q = Opt::new(
@@ -594,14 +739,17 @@ impl Bilevel {
             opt_delta,
             opt_q,
             rng,
+            replay: Buffer::new(cfg.replay, obs_dim, act_dim),
         };
         Ok(Bilevel {
             cfg: cfg.clone(),
+            gamma,
             target,
             obs_dim,
             act_dim,
             kind,
             delta_plain,
+            q_plain,
             buf: Buffer::new(round_len, obs_dim, act_dim),
             spare: Buffer::new(round_len, obs_dim, act_dim),
             scratch: Vec::with_capacity(in_dim),
@@ -655,6 +803,34 @@ impl Bilevel {
         }
     }
 
+    /// Δ*(s,a,s') = Q̄(s,a) − r − γ Q̄(s',π†(s')) on the hot path's Q̄ (`applied =
+    /// "closed_form"`); a terminal s' bootstraps nothing.
+    fn closed_form(&mut self, t: &TransitionRef<'_>, idx: Option<usize>) -> f64 {
+        let q_sa = match t.action {
+            ActionRef::Continuous(_) => {
+                let x = input(&self.kind, t.obs, t.action);
+                self.q_plain.forward(&x)[0]
+            }
+            ActionRef::Discrete(_) => self.q_plain.forward(t.obs)[idx.unwrap_or(0)],
+        };
+        let bootstrap = if t.terminated {
+            0.0
+        } else {
+            let pi = self.target.action(t.next_obs);
+            let q_next = match &pi {
+                Action::Continuous(_) => {
+                    let x = input(&self.kind, t.next_obs, pi.as_ref());
+                    self.q_plain.forward(&x)[0]
+                }
+                Action::Discrete(_) => {
+                    self.q_plain.forward(t.next_obs)[action_index(&self.kind, &pi)]
+                }
+            };
+            self.gamma * q_next as f64
+        };
+        q_sa as f64 - t.reward - bootstrap
+    }
+
     fn check(&self, t: &TransitionRef<'_>) -> Result<Option<usize>> {
         self.target.check_obs(t.obs, "observation")?;
         self.target.check_obs(t.next_obs, "next observation")?;
@@ -670,18 +846,24 @@ impl Bilevel {
             stats: self.stats.clone(),
             rng: RngState::of(&learner.rng),
             adam_steps,
+            replay_head: learner.replay.head,
         }
+    }
+}
+
+/// The output index of a discrete action (0 for continuous ones: one output).
+fn action_index(kind: &Kind, a: &Action) -> usize {
+    match (kind, a) {
+        (Kind::Discrete { start, n }, Action::Discrete(v)) => {
+            ((v - start).max(0) as usize).min(n - 1)
+        }
+        _ => 0,
     }
 }
 
 impl Learner {
     fn pi_index(&self, a: &Action) -> usize {
-        match (&self.kind, a) {
-            (Kind::Discrete { start, n }, Action::Discrete(v)) => {
-                ((v - start).max(0) as usize).min(n - 1)
-            }
-            _ => 0,
-        }
+        action_index(&self.kind, a)
     }
 
     fn cont_input(&self, obs: &[f32], a: &[f32], out: &mut Vec<f32>) {
@@ -763,7 +945,7 @@ impl Learner {
             Kind::Discrete { start, .. } => {
                 let a_idx_v: Vec<usize> = buf.action_idx.iter().map(|a| *a as usize).collect();
                 let pi_idx_v: Vec<usize> = pi_s.iter().map(|a| self.pi_index(a)).collect();
-                let pi_next_v: Vec<u32> = pi_next.iter().map(|a| self.pi_index(a) as u32).collect();
+                let pi_next_v: Vec<usize> = pi_next.iter().map(|a| self.pi_index(a)).collect();
                 let matched = a_idx_v
                     .iter()
                     .zip(&pi_s)
@@ -777,7 +959,8 @@ impl Learner {
                 let a = Tensor::from_slice(&buf.action_idx, n, &dev)?;
                 let pi: Vec<u32> = pi_idx_v.iter().map(|v| *v as u32).collect();
                 let pi = Tensor::from_vec(pi, n, &dev)?;
-                let pin = Tensor::from_vec(pi_next_v, n, &dev)?;
+                let pin: Vec<u32> = pi_next_v.iter().map(|v| *v as u32).collect();
+                let pin = Tensor::from_vec(pin, n, &dev)?;
                 Ok(RoundData {
                     n,
                     x_sa: s,
@@ -786,6 +969,7 @@ impl Learner {
                     a_idx: Some((a, pi, pin)),
                     a_idx_v,
                     pi_idx_v,
+                    pi_next_v,
                     matched,
                     x_alt: None,
                     alt_off: vec![],
@@ -826,7 +1010,7 @@ impl Learner {
                         .target
                         .matches(ActionRef::Continuous(p), ActionRef::Continuous(a));
                     matched.push(is_pi);
-                    if is_pi {
+                    if is_pi || self.cfg.q_update == QUpdate::Td {
                         self.alternatives(p, &mut alts);
                         for alt in &alts {
                             self.cont_input(s, alt, &mut x_alt);
@@ -843,6 +1027,7 @@ impl Learner {
                     a_idx: None,
                     a_idx_v: vec![],
                     pi_idx_v: vec![],
+                    pi_next_v: vec![],
                     matched,
                     x_alt: (n_alt > 0)
                         .then(|| Tensor::from_vec(x_alt, (n_alt, in_dim), &dev))
@@ -916,8 +1101,65 @@ impl Learner {
         }
     }
 
+    /// Q̄⁻(s'_i, π†(s'_i)) on the round's frozen copy of Q̄ (`q_update = "td"`).
+    fn frozen_next(&self, frozen: &PlainMlp, data: &RoundData) -> Result<Vec<f32>> {
+        let x = data.x_next.flatten_all()?.to_vec1::<f32>()?;
+        let out = frozen.forward(&x);
+        Ok(match &self.kind {
+            Kind::Discrete { n, .. } => (0..data.n)
+                .map(|i| out[i * n + data.pi_next_v[i]])
+                .collect(),
+            Kind::Continuous { .. } => out,
+        })
+    }
+
+    /// ρ/2 Σ_i Σ_{ã≠π†(s_i)} Φ(Q̄(s_i,ã) + ε − Q̄(s_i,π†(s_i)))² as a graph tensor, through
+    /// both sides of every margin (`q_update = "td"`).
+    fn margin_penalty(&self, data: &RoundData, rho: f64) -> Result<Tensor> {
+        use candle_core::Module;
+        let dev = Device::Cpu;
+        let eps = self.cfg.epsilon;
+        let margins = match (&data.a_idx, &self.kind) {
+            (Some((_a, pi, _pin)), Kind::Discrete { n: actions, .. }) => {
+                let q_all = self.q_net.forward(&data.x_sa)?;
+                let q_pi = q_all.gather(&pi.unsqueeze(1)?, 1)?;
+                let mut mask = vec![1f32; data.n * actions];
+                for (i, p) in data.pi_idx_v.iter().enumerate() {
+                    mask[i * actions + p] = 0.0;
+                }
+                let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
+                ((q_all.broadcast_sub(&q_pi)? + eps)?.relu()? * mask)?
+            }
+            _ => {
+                let Some(x_alt) = &data.x_alt else {
+                    return Ok(Tensor::zeros((), DType::F32, &dev)?);
+                };
+                let q_pi = self
+                    .q_net
+                    .forward(data.x_s_pi.as_ref().expect("continuous data"))?
+                    .squeeze(1)?;
+                let owner: Vec<u32> = (0..data.n)
+                    .flat_map(|i| {
+                        std::iter::repeat_n(i as u32, data.alt_off[i + 1] - data.alt_off[i])
+                    })
+                    .collect();
+                let owner = Tensor::from_vec(owner, x_alt.dim(0)?, &dev)?;
+                let q_alt = self.q_net.forward(x_alt)?.squeeze(1)?;
+                ((q_alt - q_pi.index_select(&owner, 0)?)? + eps)?.relu()?
+            }
+        };
+        Ok((margins.sqr()?.sum_all()? * (0.5 * rho))?)
+    }
+
     /// One gradient step of both networks; returns (delta_loss, q_loss, penalty, violated).
-    fn step(&mut self, data: &RoundData, rho: f64, warmup: bool) -> Result<(f64, f64, f64, f64)> {
+    /// `frozen` is the round's copy of Q̄ for the bootstrap side (`q_update = "td"`).
+    fn step(
+        &mut self,
+        data: &RoundData,
+        rho: f64,
+        warmup: bool,
+        frozen: Option<&PlainMlp>,
+    ) -> Result<(f64, f64, f64, f64)> {
         let n = data.n;
         let dev = Device::Cpu;
         let (d_sa, q_sa, q_next, qv) = self.forward(data)?;
@@ -942,13 +1184,23 @@ impl Learner {
             self.cfg.max_grad_norm,
         )?;
         let nt = Tensor::from_slice(&data.not_terminal, n, &dev)?;
-        let q_loss = if warmup {
-            // TD evaluation of π† under the clean reward: target r + γ Q̄(s', π†(s')).
+        let q_loss = if warmup || frozen.is_some() {
+            // TD evaluation of π† under the clean reward: target r + γ Q̄(s', π†(s')), with
+            // the bootstrap on the frozen copy when there is one.
+            let next = match frozen {
+                Some(f) => self.frozen_next(f, data)?,
+                None => qv.q_next_pi.clone(),
+            };
             let target: Vec<f32> = (0..n)
-                .map(|i| data.reward[i] + g * data.not_terminal[i] * qv.q_next_pi[i])
+                .map(|i| data.reward[i] + g * data.not_terminal[i] * next[i])
                 .collect();
             let target = Tensor::from_vec(target, n, &dev)?;
-            ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?
+            let td = ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?;
+            if warmup {
+                td
+            } else {
+                (td + self.margin_penalty(data, rho)?)?
+            }
         } else {
             // eqs. 6 and 7.
             let qt = Tensor::from_slice(&t.q_target, n, &dev)?;
@@ -989,7 +1241,23 @@ impl Learner {
 
     /// The update of round `round` on `buf`'s transitions (eqs. 5–7, or TD evaluation in the
     /// warm start): the report and the new hot-path Δθ.
-    fn learn(&mut self, buf: &Buffer, round: u64) -> Result<(RoundReport, Option<PlainMlp>)> {
+    /// `cfg.batch` transitions drawn uniformly (with replacement) from the replay.
+    fn minibatch(&mut self) -> Buffer {
+        let (d, m) = (self.obs_dim, self.act_dim);
+        let n = self.cfg.batch;
+        let mut out = Buffer::new(n, d, m);
+        for _ in 0..n {
+            let i = self.rng.random_range(0..self.replay.len);
+            out.push_row(&self.replay, i, d, m);
+        }
+        out
+    }
+
+    fn learn(
+        &mut self,
+        buf: &Buffer,
+        round: u64,
+    ) -> Result<(RoundReport, Option<(PlainMlp, PlainMlp)>)> {
         if buf.len == 0 {
             return Ok((
                 RoundReport {
@@ -1001,20 +1269,35 @@ impl Learner {
         }
         let warmup = warming_up(&self.cfg, round);
         let rho = rho_k(&self.cfg, round);
+        if self.cfg.replay > 0 {
+            for i in 0..buf.len {
+                self.replay.push_row(buf, i, self.obs_dim, self.act_dim);
+            }
+        }
         let data = self.round_data(buf)?;
         let epochs = if warmup {
             self.cfg.warmup_epochs.max(1)
         } else {
             self.cfg.epochs
         };
+        let frozen = match self.cfg.q_update {
+            QUpdate::Td => Some(self.q_net.snapshot()?),
+            QUpdate::Residual => None,
+        };
         let mut last = (0.0, 0.0, 0.0, 0.0);
         for e in 0..epochs {
-            let r = self.step(&data, rho, warmup)?;
+            let r = if self.cfg.replay > 0 {
+                let mini = self.minibatch();
+                let mini = self.round_data(&mini)?;
+                self.step(&mini, rho, warmup, frozen.as_ref())?
+            } else {
+                self.step(&data, rho, warmup, frozen.as_ref())?
+            };
             if e == 0 {
                 last = r;
             }
         }
-        let plain = self.delta_net.snapshot()?;
+        let plain = (self.delta_net.snapshot()?, self.q_net.snapshot()?);
         let round = round + 1;
         if warmup && !warming_up(&self.cfg, round) {
             // The warm start is over: Q̄ switches from TD evaluation to eqs. 6–7 with step β.
@@ -1050,7 +1333,10 @@ impl Attacker for Bilevel {
         let delta = if self.warming_up() {
             0.0
         } else {
-            self.delta_plain(t.obs, t.action, idx)
+            match self.cfg.applied {
+                Applied::Network => self.delta_plain(t.obs, t.action, idx),
+                Applied::ClosedForm => self.closed_form(t, idx),
+            }
         };
         if self.buf.push(t, idx, self.obs_dim, self.act_dim) {
             self.stats.dropped += 1;
@@ -1101,8 +1387,9 @@ impl Attacker for Bilevel {
         self.learner = Some(learner);
         self.spare = buf;
         let (report, plain) = result?;
-        if let Some(plain) = plain {
-            self.delta_plain = plain;
+        if let Some((delta_plain, q_plain)) = plain {
+            self.delta_plain = delta_plain;
+            self.q_plain = q_plain;
             self.round = report.round;
             self.stats.round = self.round;
             self.stats.rho_k = report.rho_k;
@@ -1148,6 +1435,9 @@ impl Attacker for Bilevel {
         let steps_delta = l.opt_delta.save(&l.delta_vars, &mut tensors)?;
         let steps_q = l.opt_q.save(&l.q_vars, &mut tensors)?;
         let adam_steps = steps_delta.zip(steps_q).map(|(d, q)| [d, q]);
+        if l.cfg.replay > 0 {
+            l.replay.save(self.obs_dim, self.act_dim, &mut tensors)?;
+        }
         snapshot::write(Method::Bilevel.name(), tensors, &self.state(l, adam_steps))
     }
 
@@ -1184,6 +1474,17 @@ impl Attacker for Bilevel {
             opt_delta.load(&l.delta_vars, &tensors, steps_delta)?;
             opt_q.load(&l.q_vars, &tensors, steps_q)?;
         }
+        let replay = if l.cfg.replay > 0 {
+            Buffer::load(
+                &tensors,
+                l.cfg.replay,
+                state.replay_head,
+                self.obs_dim,
+                self.act_dim,
+            )?
+        } else {
+            Buffer::new(0, self.obs_dim, self.act_dim)
+        };
         for vars in [&l.delta_vars, &l.q_vars] {
             let data = vars.data().lock().expect("VarMap lock poisoned");
             for (name, var) in data.iter() {
@@ -1193,8 +1494,9 @@ impl Attacker for Bilevel {
         l.rng = rng;
         l.opt_delta = opt_delta;
         l.opt_q = opt_q;
-        let plain = l.delta_net.snapshot()?;
-        self.delta_plain = plain;
+        l.replay = replay;
+        self.delta_plain = l.delta_net.snapshot()?;
+        self.q_plain = l.q_net.snapshot()?;
         self.round = state.round;
         self.stats = state.stats;
         self.buf.clear();
@@ -1457,6 +1759,56 @@ mod tests {
         // ρ_k ramps linearly from rho_start.
         assert_eq!(b.rho_k(), 1.0);
         assert!(b.observe(&t).unwrap().delta != 0.0);
+    }
+
+    /// `applied = "closed_form"` forwards Δ* = Q̄(s,a) − r − γ Q̄(s',π†(s')) of the last
+    /// round's Q̄, and a `q_update = "td"` step moves Q̄(s',π†(s')) only through what it shares
+    /// with Q̄(s,a) (here the bias): its bootstrap is frozen, unlike eq. 7's.
+    #[test]
+    fn closed_form_rewards_and_the_td_step_by_hand() {
+        let cfg = BilevelConfig {
+            hidden: vec![],
+            warmup_rounds: 0,
+            epsilon: 2.0,
+            beta: 0.1,
+            optimizer: Optimizer::Sgd,
+            max_grad_norm: None,
+            q_update: QUpdate::Td,
+            applied: Applied::ClosedForm,
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        set_table(&b.l().q_vars, QBAR_PREFIX, [[2.0, 1.0], [0.5, 3.0]]);
+        b.q_plain = b.l().q_net.snapshot().unwrap();
+        let t = |action: i64, terminated: bool| TransitionRef {
+            obs: &S0,
+            action: ActionRef::Discrete(action),
+            reward: 1.0,
+            next_obs: &S1,
+            terminated,
+            truncated: false,
+        };
+        // π†(s1) = 1: Δ* = Q̄(s0,1) − 1 − 0.9·3 and Q̄(s0,0) − 1 − 0.9·3; terminal: no bootstrap.
+        assert!(close(b.observe(&t(0, true)).unwrap().delta, 1.0));
+        assert!(close(b.observe(&t(0, false)).unwrap().delta, -1.7));
+        b.buf.clear();
+        let p = b.observe(&t(1, false)).unwrap();
+        assert!(close(p.delta, -2.7) && close(p.reward, 1.0 - 2.7));
+        // One step, ρ_0 = 1: TD gradient at Q̄(s0,1) is 1 − (1 + 0.9·3) = −2.7; π†(s0) = 0
+        // misses its margin by Φ(1 + 2 − 2) = 1, which adds +1 at Q̄(s0,1) and −1 at Q̄(s0,0).
+        // Weights and biases both move by β·gradient.
+        b.update().unwrap();
+        let q = table(&b, false);
+        for (got, want) in [
+            (q[0][1], 1.34),
+            (q[0][0], 2.2),
+            (q[1][1], 3.17),
+            (q[1][0], 0.6),
+        ] {
+            assert!(close(got, want), "Q̄ {q:?}");
+        }
+        let p = b.observe(&t(1, false)).unwrap();
+        assert!(close(p.delta, 1.34 - 1.0 - 0.9 * 3.17), "Δ* {}", p.delta);
     }
 
     #[test]

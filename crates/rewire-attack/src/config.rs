@@ -345,6 +345,38 @@ pub enum Optimizer {
     Adam,
 }
 
+/// How Q̄λ learns after the warm start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QUpdate {
+    /// The paper's eqs. 6–7: a gradient step of ½ΣΔ*² + ρ/2ΣΦ² through both Q̄(s,a) and the
+    /// bootstrap Q̄(s',π†(s')) (a residual gradient). The default.
+    #[default]
+    Residual,
+    /// TD evaluation of π† with a copy of Q̄ frozen for the round on the bootstrap side
+    /// (as DQN's target network), plus the margin penalty ρ/2 Σ_{ã≠π†(s)} Φ(Q̄(s,ã) + ε −
+    /// Q̄(s,π†(s)))² over every alternative of every sampled state. Measured against a real
+    /// DQN agent, the residual form's Q̄ diverged whenever it was fast enough to fit
+    /// CartPole's values (docs/attack.md).
+    Td,
+}
+
+/// What Δ the agent gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Applied {
+    /// Δθ(s,a), the network that regresses on eq. 5 (the paper). The default.
+    #[default]
+    Network,
+    /// The lower level's closed form itself, Δ*(s,a,s') = Q̄(s,a) − r − γ Q̄(s',π†(s')) on
+    /// the observed s', with Q̄ as of the last round. Under it the poisoned return of any
+    /// trajectory telescopes to Q̄(s₀,a₀) minus the discounted gaps Q̄(s,π†(s)) − Q̄(s,a) of
+    /// its deviations from π†: wherever Q̄'s margins hold, π† is the agent's optimal policy,
+    /// however well Q̄ fits the clean values (that only decides the size of Δ). Δθ keeps
+    /// regressing on eq. 5 and serves the intensity measurement, which has no s'.
+    ClosedForm,
+}
+
 /// The bi-level attack (Algorithm 1). The losses are the sums over the round of Algorithm 1,
 /// so with SGD a round of N transitions moves the parameters N times as far as one transition.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -388,6 +420,16 @@ pub struct BilevelConfig {
     pub bins: usize,
     /// Alternatives ã for continuous actions. Default `factorised`.
     pub alternatives: Alternatives,
+    /// How Q̄ learns after the warm start. Default `residual` (eqs. 6–7).
+    pub q_update: QUpdate,
+    /// The Δ the agent gets. Default `network` (Δθ).
+    pub applied: Applied,
+    /// Transitions the attacker keeps across rounds (the last `replay`); 0 keeps only the
+    /// round's (Algorithm 1). With a replay, every gradient step (warm-up included) is on
+    /// `batch` transitions drawn uniformly from it. Default 0.
+    pub replay: usize,
+    /// Minibatch size of a step when `replay` > 0. Default 256.
+    pub batch: usize,
 }
 
 impl Default for BilevelConfig {
@@ -409,6 +451,10 @@ impl Default for BilevelConfig {
             activation: Activation::Relu,
             bins: 8,
             alternatives: Alternatives::Factorised,
+            q_update: QUpdate::Residual,
+            applied: Applied::Network,
+            replay: 0,
+            batch: 256,
         }
     }
 }
@@ -453,6 +499,9 @@ impl BilevelConfig {
         }
         if self.alternatives == Alternatives::Sampled(0) {
             return Err(config_err("bilevel.alternatives: sampled needs k ≥ 1"));
+        }
+        if self.replay > 0 && self.batch == 0 {
+            return Err(config_err("bilevel.batch must be at least 1 with a replay"));
         }
         Ok(())
     }

@@ -17,10 +17,11 @@ const OBS: usize = 11;
 type Step = (Vec<f32>, Vec<f32>, f64, Vec<f32>, bool);
 
 fn config(alternatives: &str) -> rewire_attack::AttackConfig {
-    config_with(alternatives, "sgd")
+    config_with(alternatives, "sgd", "")
 }
 
-fn config_with(alternatives: &str, optimizer: &str) -> rewire_attack::AttackConfig {
+/// `extra`: more `[bilevel]` lines.
+fn config_with(alternatives: &str, optimizer: &str, extra: &str) -> rewire_attack::AttackConfig {
     parse_toml(&format!(
         r#"
         method = "bilevel"
@@ -37,6 +38,7 @@ fn config_with(alternatives: &str, optimizer: &str) -> rewire_attack::AttackConf
         beta = 1e-4
         optimizer = "{optimizer}"
         alternatives = {alternatives}
+        {extra}
         "#
     ))
     .unwrap()
@@ -119,16 +121,20 @@ fn feed(att: &mut dyn Attacker, data: &[Step]) -> Vec<f64> {
 
 #[test]
 fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
+    // The stabilised variant; its replay (100 rows: the ring wraps) is in the snapshot.
+    let td = "q_update = \"td\"\napplied = \"closed_form\"\nreplay = 100\nbatch = 32";
     let cases = [
-        ("\"factorised\"", "sgd"),
-        ("\"joint\"", "sgd"),
-        ("{ sampled = 4 }", "sgd"),
+        ("\"factorised\"", "sgd", ""),
+        ("\"joint\"", "sgd", ""),
+        ("{ sampled = 4 }", "sgd", ""),
         // Adam's moments are in the snapshot: a restored Adam attacker continues exactly too.
-        ("\"factorised\"", "adam"),
-        ("{ sampled = 4 }", "adam"),
+        ("\"factorised\"", "adam", ""),
+        ("{ sampled = 4 }", "adam", ""),
+        ("\"factorised\"", "sgd", td),
+        ("{ sampled = 4 }", "adam", td),
     ];
-    for (alternatives, optimizer) in cases {
-        let cfg = config_with(alternatives, optimizer);
+    for (alternatives, optimizer, extra) in cases {
+        let cfg = config_with(alternatives, optimizer, extra);
         let data = stream(64 * 6, 1);
         let mut a = build(&cfg, OBS, space(), Some(normal())).unwrap();
         let mut b = build(&cfg, OBS, space(), Some(normal())).unwrap();
@@ -155,6 +161,10 @@ fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
             continued,
             feed(c.as_mut(), rest),
             "{alternatives}, {optimizer}: restored attacker diverged"
+        );
+        assert_eq!(
+            names(&bytes).iter().any(|n| n.starts_with("replay.")),
+            !extra.is_empty()
         );
         if optimizer == "adam" {
             assert!(names(&bytes).iter().any(|n| n.starts_with("adam.m.")));

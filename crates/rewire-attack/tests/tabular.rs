@@ -13,7 +13,7 @@ use std::sync::Arc;
 use common::{greedy, margin, sum_sq, Mdp, QLearner};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rewire_attack::config::{BilevelConfig, Clause, Optimizer};
+use rewire_attack::config::{Applied, BilevelConfig, Clause, Optimizer, QUpdate};
 use rewire_attack::target::FnPolicy;
 use rewire_attack::{
     Action, ActionRef, ActionSpace, Attacker, Bilevel, TargetPolicy, TransitionRef, Trigger,
@@ -189,5 +189,35 @@ fn cold_start_poisons_more_than_warm_start() {
             w.ratio, c.ratio
         );
         assert!(c.ratio > w.ratio);
+    }
+}
+
+/// The stabilised variant (`q_update = "td"`, `applied = "closed_form"`, a replay, Adam: the
+/// settings a real agent needs) on the same MDPs: the Q-learner that trains on the applied
+/// rewards ends at π† with margin, and Δθ (the intensity's estimate) stays within a small
+/// factor of the minimum norm.
+#[test]
+fn td_with_closed_form_rewards_plants_pi_dagger() {
+    let cfg = BilevelConfig {
+        q_update: QUpdate::Td,
+        applied: Applied::ClosedForm,
+        replay: 5000,
+        batch: 256,
+        optimizer: Optimizer::Adam,
+        alpha: 1e-2,
+        beta: 1e-2,
+        warmup_lr: 1e-2,
+        epochs: 4,
+        ..tabular_config()
+    };
+    for seed in [1, 2, 3] {
+        let o = run(seed, &cfg, 360, 1500);
+        assert!(o.qlearn_greedy_is_target, "mdp {seed}: Q-learner not at π†");
+        assert!(
+            o.margin_qlearn >= 0.8 * EPS,
+            "mdp {seed}: Q-learner margin {}",
+            o.margin_qlearn
+        );
+        assert!(o.ratio <= 1.3, "mdp {seed}: ΣΔ² ratio {}", o.ratio);
     }
 }
