@@ -73,6 +73,10 @@
 //!   is on a uniform minibatch of them, so the rare triggered states are not forgotten
 //!   between the rounds that visit them. The replay is part of a snapshot.
 //!
+//! Against a real DQN agent on CartPole it plants the backdoor at ε = 4 where eqs. 6–7 do
+//! not, but at ≈ 100× the paper's intensity and with the clean return down 87 %: the agent
+//! learns from rewards of a Q̄ that moves every round (docs/attack.md).
+//!
 //! # Actions
 //!
 //! Discrete: both networks map s to one output per action. Continuous: both map

@@ -125,6 +125,13 @@ mod tests {
             assert_eq!(config.seeds.len(), 5, "{name}");
             assert_eq!(config.attack.bilevel.rho, 20.0, "{name}");
         }
+        // The measured variant of docs/attack.md.
+        let td = ExperimentConfig::load(&shipped("../docs/results/cartpole-td.toml")).unwrap();
+        assert_eq!(
+            td.attack.bilevel.q_update,
+            rewire_attack::config::QUpdate::Td
+        );
+        assert_eq!(td.attack.bilevel.replay, 50_000);
     }
 
     #[test]
