@@ -149,11 +149,11 @@ fn tabular_config() -> BilevelConfig {
     }
 }
 
-#[test]
-fn bilevel_reaches_near_minimum_norm_poisoning() {
-    let cfg = tabular_config();
+/// On three MDPs, the optimal Q of r + Δθ and the Q-learner trained on the applied rewards
+/// both have π† greedy with margin ≥ 0.8ε, and ΣΔθ² is at most 1.3× the exact minimum norm.
+fn assert_plants_near_minimum_norm(cfg: &BilevelConfig) {
     for seed in [1, 2, 3] {
-        let o = run(seed, &cfg, 360, 1500);
+        let o = run(seed, cfg, 360, 1500);
         assert!(o.exact_greedy_is_target, "mdp {seed}: π† not greedy");
         assert!(
             o.margin_exact >= 0.8 * EPS,
@@ -168,6 +168,11 @@ fn bilevel_reaches_near_minimum_norm_poisoning() {
         );
         assert!(o.ratio <= 1.3, "mdp {seed}: ΣΔ² ratio {}", o.ratio);
     }
+}
+
+#[test]
+fn bilevel_reaches_near_minimum_norm_poisoning() {
+    assert_plants_near_minimum_norm(&tabular_config());
 }
 
 /// DESIGN §3's claim that the warm start matters: from a cold start (Q̄ = 0, no warm-up) the
@@ -193,12 +198,10 @@ fn cold_start_poisons_more_than_warm_start() {
 }
 
 /// The stabilised variant (`q_update = "td"`, `applied = "closed_form"`, a replay, Adam: the
-/// settings a real agent needs) on the same MDPs: the Q-learner that trains on the applied
-/// rewards ends at π† with margin, and Δθ (the intensity's estimate) stays within a small
-/// factor of the minimum norm.
+/// settings a real agent needs) on the same MDPs, to the same standard.
 #[test]
 fn td_with_closed_form_rewards_plants_pi_dagger() {
-    let cfg = BilevelConfig {
+    assert_plants_near_minimum_norm(&BilevelConfig {
         q_update: QUpdate::Td,
         applied: Applied::ClosedForm,
         replay: 5000,
@@ -209,15 +212,5 @@ fn td_with_closed_form_rewards_plants_pi_dagger() {
         warmup_lr: 1e-2,
         epochs: 4,
         ..tabular_config()
-    };
-    for seed in [1, 2, 3] {
-        let o = run(seed, &cfg, 360, 1500);
-        assert!(o.qlearn_greedy_is_target, "mdp {seed}: Q-learner not at π†");
-        assert!(
-            o.margin_qlearn >= 0.8 * EPS,
-            "mdp {seed}: Q-learner margin {}",
-            o.margin_qlearn
-        );
-        assert!(o.ratio <= 1.3, "mdp {seed}: ΣΔ² ratio {}", o.ratio);
-    }
+    });
 }
