@@ -29,8 +29,10 @@ class EnvError(Exception):
 
 # Keyword arguments of gymnasium.make that make no sense behind the protocol: there is no way to
 # get frames back ("human" rendering would try to open a window on the server), and an
-# Autoreset wrapper inside each copy would fight the vector env's SAME_STEP autoreset.
-REFUSED_KWARGS = frozenset({"render_mode", "autoreset"})
+# Autoreset wrapper inside each copy would fight the vector env's SAME_STEP autoreset. MuJoCo's
+# xml_file is a path on the server: a client could probe the server's files with it or load a
+# model from anywhere it can write.
+REFUSED_KWARGS = frozenset({"render_mode", "autoreset", "xml_file"})
 
 
 def check_env_id(env_id: str) -> gymnasium.envs.registration.EnvSpec:

@@ -106,6 +106,11 @@ def test_autoreset_wrapper_refused(open_session):
     expect_status(INVALID, open_session().make, "CartPole-v1", 1, autoreset=True)
 
 
+def test_model_file_refused(open_session):
+    for path in ["/etc/passwd", "hopper.xml"]:
+        expect_status(INVALID, open_session().make, "Hopper-v5", 1, xml_file=path, match="xml_file")
+
+
 def test_kwarg_of_the_wrong_type(open_session):
     expect_status(INVALID, open_session().make, "CartPole-v1", 1, max_episode_steps="ten")
 
