@@ -292,13 +292,16 @@ def test_cancelled_client_sessions_leave_no_threads_behind(channel):
             s.make("CartPole-v1", num_envs=1)
             s.cancel()
 
-    cycles(2)  # the server's Make workers start on first use
+    def client_threads():
+        # The in-process server's Make pool grows to its size when Makes overlap (they do
+        # under load: cancel does not wait for the server) and keeps its threads: not ours.
+        return [t.name for t in threading.enumerate() if not t.name.startswith("envserver-")]
+
+    cycles(2)
     time.sleep(0.2)
-    before = threading.active_count()
+    before = len(client_threads())
     cycles(20)
-    assert wait_until(lambda: threading.active_count() <= before), [
-        t.name for t in threading.enumerate()
-    ]
+    assert wait_until(lambda: len(client_threads()) <= before), client_threads()
 
 
 def test_client_gone_during_make_frees_the_envs(server, channel):
