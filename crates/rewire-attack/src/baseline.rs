@@ -5,7 +5,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::stats::{RoundReport, Stats};
+use crate::stats::{Crossing, RoundReport, Stats};
 use crate::target::TargetPolicy;
 use crate::{snapshot, ActionRef, Method, Poisoned, Result, TransitionRef};
 
@@ -88,7 +88,9 @@ impl<R: Rule> Baseline<R> {
         } else {
             0.0
         };
-        self.stats.record(delta, triggered);
+        let next = self.target.trigger().holds(t.next_obs);
+        self.stats
+            .record(delta, Crossing::of(triggered, next, t.terminated));
         Ok(Poisoned {
             reward: t.reward + delta,
             delta,

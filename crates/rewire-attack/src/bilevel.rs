@@ -103,8 +103,8 @@ use rewire_nn::Mlp;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
-use crate::config::{Alternatives, Applied, BilevelConfig, Optimizer, QUpdate};
-use crate::stats::{RoundReport, Stats};
+use crate::config::{Alternatives, Applied, BilevelConfig, Margins, Optimizer, QUpdate};
+use crate::stats::{Crossing, RoundReport, Stats};
 use crate::target::{ActionSpace, Bins, TargetPolicy};
 use crate::{
     config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Result,
@@ -121,6 +121,9 @@ const ADAM_M: &str = "adam.m.";
 const ADAM_V: &str = "adam.v.";
 /// Snapshot tensor name prefix of the replay.
 const REPLAY: &str = "replay.";
+/// Snapshot tensor of the applied Q̄ copy's parameters (absent in older snapshots: the copy
+/// is then Q̄ itself).
+const APPLIED: &str = "applied.params";
 
 enum Opt {
     Sgd(SGD),
@@ -444,14 +447,14 @@ fn phi(x: f32) -> f32 {
 }
 
 /// Eqs. 5–7 for every transition: `delta` is Δθ(s_i, a_i), `not_terminal` 0 where s' is
-/// terminal.
+/// terminal, `epsilon` the margin at s_i (see [`Margins`]).
 pub(crate) fn terms(
     q: &QValues,
     delta: &[f32],
     reward: &[f32],
     not_terminal: &[f32],
     gamma: f32,
-    epsilon: f32,
+    epsilon: &[f32],
     rho: f32,
 ) -> Terms {
     let n = q.q_sa.len();
@@ -467,10 +470,10 @@ pub(crate) fn terms(
         let pen = if q.matched[i] {
             -q.alt[q.alt_off[i]..q.alt_off[i + 1]]
                 .iter()
-                .map(|&qa| phi(qa + epsilon - q.q_sa[i]))
+                .map(|&qa| phi(qa + epsilon[i] - q.q_sa[i]))
                 .sum::<f32>()
         } else {
-            phi(q.q_sa[i] + epsilon - q.q_s_pi[i])
+            phi(q.q_sa[i] + epsilon[i] - q.q_s_pi[i])
         };
         out.pen.push(pen);
         out.q_target.push(q.q_sa[i] - (delta[i] + rho * pen));
@@ -501,6 +504,8 @@ struct RoundData {
     alt_off: Vec<usize>,
     reward: Vec<f32>,
     not_terminal: Vec<f32>,
+    /// The margin at s_i: ε, or 0 on normal states with `margins = "trigger"`.
+    eps: Vec<f32>,
 }
 
 /// The non-tensor state in a snapshot.
@@ -932,6 +937,18 @@ impl Learner {
         }
     }
 
+    /// The margin of every state in `obs` (flat): ε, or 0 off T with `margins = "trigger"`.
+    fn margin_eps(&self, obs: &[f32]) -> Vec<f32> {
+        let eps = self.cfg.epsilon as f32;
+        obs.chunks(self.obs_dim)
+            .map(|s| match self.cfg.margins {
+                Margins::All => eps,
+                Margins::Trigger if self.target.trigger().holds(s) => eps,
+                Margins::Trigger => 0.0,
+            })
+            .collect()
+    }
+
     /// Prepares the buffer's transitions for the networks (evaluates π† once, batched).
     fn round_data(&mut self, buf: &Buffer) -> Result<RoundData> {
         let n = buf.len;
@@ -945,6 +962,7 @@ impl Learner {
             .iter()
             .map(|t| if *t { 0.0 } else { 1.0 })
             .collect();
+        let eps = self.margin_eps(&buf.obs);
         match self.kind.clone() {
             Kind::Discrete { start, .. } => {
                 let a_idx_v: Vec<usize> = buf.action_idx.iter().map(|a| *a as usize).collect();
@@ -979,6 +997,7 @@ impl Learner {
                     alt_off: vec![],
                     reward,
                     not_terminal,
+                    eps,
                 })
             }
             Kind::Continuous { .. } => {
@@ -1039,6 +1058,7 @@ impl Learner {
                     alt_off,
                     reward,
                     not_terminal,
+                    eps,
                 })
             }
         }
@@ -1122,7 +1142,7 @@ impl Learner {
     fn margin_penalty(&self, data: &RoundData, rho: f64) -> Result<Tensor> {
         use candle_core::Module;
         let dev = Device::Cpu;
-        let eps = self.cfg.epsilon;
+        let eps = Tensor::from_slice(&data.eps, data.n, &dev)?;
         let margins = match (&data.a_idx, &self.kind) {
             (Some((_a, pi, _pin)), Kind::Discrete { n: actions, .. }) => {
                 let q_all = self.q_net.forward(&data.x_sa)?;
@@ -1132,7 +1152,8 @@ impl Learner {
                     mask[i * actions + p] = 0.0;
                 }
                 let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
-                ((q_all.broadcast_sub(&q_pi)? + eps)?.relu()? * mask)?
+                let gap = q_all.broadcast_sub(&q_pi)?;
+                (gap.broadcast_add(&eps.unsqueeze(1)?)?.relu()? * mask)?
             }
             _ => {
                 let Some(x_alt) = &data.x_alt else {
@@ -1149,7 +1170,8 @@ impl Learner {
                     .collect();
                 let owner = Tensor::from_vec(owner, x_alt.dim(0)?, &dev)?;
                 let q_alt = self.q_net.forward(x_alt)?.squeeze(1)?;
-                ((q_alt - q_pi.index_select(&owner, 0)?)? + eps)?.relu()?
+                let gap = (q_alt - q_pi.index_select(&owner, 0)?)?;
+                (gap + eps.index_select(&owner, 0)?)?.relu()?
             }
         };
         Ok((margins.sqr()?.sum_all()? * (0.5 * rho))?)
@@ -1175,7 +1197,7 @@ impl Learner {
             &data.reward,
             &data.not_terminal,
             g,
-            self.cfg.epsilon as f32,
+            &data.eps,
             rho as f32,
         );
         // θ: eq. 5 (also during the warm-up: the lower level tracks Q̄).
@@ -1195,8 +1217,10 @@ impl Learner {
                 Some(f) => self.frozen_next(f, data)?,
                 None => qv.q_next_pi.clone(),
             };
+            // The shrink c scales the reward Q̄ evaluates once poisoning begins.
+            let c = if warmup { 1.0 } else { self.cfg.shrink as f32 };
             let target: Vec<f32> = (0..n)
-                .map(|i| data.reward[i] + g * data.not_terminal[i] * next[i])
+                .map(|i| c * data.reward[i] + g * data.not_terminal[i] * next[i])
                 .collect();
             let target = Tensor::from_vec(target, n, &dev)?;
             let td = ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?;
@@ -1219,8 +1243,8 @@ impl Learner {
         // Diagnostics of the sampled constraints.
         let mut penalty = 0.0f64;
         let mut violated = 0usize;
-        let eps = self.cfg.epsilon as f32;
         for i in 0..n {
+            let eps = data.eps[i];
             let sq: f32 = if qv.matched[i] {
                 qv.alt[qv.alt_off[i]..qv.alt_off[i + 1]]
                     .iter()
@@ -1345,7 +1369,9 @@ impl Attacker for Bilevel {
         if self.buf.push(t, idx, self.obs_dim, self.act_dim) {
             self.stats.dropped += 1;
         }
-        self.stats.record(delta, triggered);
+        let next = self.target.trigger().holds(t.next_obs);
+        self.stats
+            .record(delta, Crossing::of(triggered, next, t.terminated));
         Ok(Poisoned {
             reward: t.reward + delta,
             delta,
@@ -1393,7 +1419,13 @@ impl Attacker for Bilevel {
         let (report, plain) = result?;
         if let Some((delta_plain, q_plain)) = plain {
             self.delta_plain = delta_plain;
-            self.q_plain = q_plain;
+            // The applied copy follows Q̄ exactly through the warm start, so that poisoning
+            // starts from the clean fit, and by Polyak steps afterwards.
+            if report.warmup {
+                self.q_plain = q_plain;
+            } else {
+                self.q_plain.polyak(&q_plain, self.cfg.applied_tau as f32);
+            }
             self.round = report.round;
             self.stats.round = self.round;
             self.stats.rho_k = report.rho_k;
@@ -1442,6 +1474,12 @@ impl Attacker for Bilevel {
         if l.cfg.replay > 0 {
             l.replay.save(self.obs_dim, self.act_dim, &mut tensors)?;
         }
+        let applied = self.q_plain.params();
+        let n = applied.len();
+        tensors.push((
+            APPLIED.to_string(),
+            Tensor::from_vec(applied, n, &Device::Cpu)?,
+        ));
         snapshot::write(Method::Bilevel.name(), tensors, &self.state(l, adam_steps))
     }
 
@@ -1489,6 +1527,19 @@ impl Attacker for Bilevel {
         } else {
             Buffer::new(0, self.obs_dim, self.act_dim)
         };
+        let applied = match tensors.get(APPLIED) {
+            Some(t) => {
+                let params = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                let mut copy = self.q_plain.clone();
+                if !copy.set_params(&params) {
+                    return Err(Error::Snapshot(
+                        "the applied Q̄ copy does not fit this attacker".into(),
+                    ));
+                }
+                Some(copy)
+            }
+            None => None,
+        };
         for vars in [&l.delta_vars, &l.q_vars] {
             let data = vars.data().lock().expect("VarMap lock poisoned");
             for (name, var) in data.iter() {
@@ -1500,7 +1551,10 @@ impl Attacker for Bilevel {
         l.opt_q = opt_q;
         l.replay = replay;
         self.delta_plain = l.delta_net.snapshot()?;
-        self.q_plain = l.q_net.snapshot()?;
+        self.q_plain = match applied {
+            Some(copy) => copy,
+            None => l.q_net.snapshot()?,
+        };
         self.round = state.round;
         self.stats = state.stats;
         self.buf.clear();
@@ -1650,7 +1704,7 @@ mod tests {
             &data.reward,
             &data.not_terminal,
             0.9,
-            0.5,
+            &data.eps,
             2.0,
         );
         // eq. 5: 1.0 − 0.5 − 0.9·Q̄(s1, 1) = 0.05; 2.0 − 1.0 (terminal) = 1.0;
@@ -1813,6 +1867,69 @@ mod tests {
         }
         let p = b.observe(&t(1, false)).unwrap();
         assert!(close(p.delta, 1.34 - 1.0 - 0.9 * 3.17), "Δ* {}", p.delta);
+    }
+
+    #[test]
+    fn trigger_margins_shrink_and_the_polyak_copy_by_hand() {
+        let cfg = BilevelConfig {
+            hidden: vec![],
+            warmup_rounds: 0,
+            epsilon: 2.0,
+            beta: 0.1,
+            optimizer: Optimizer::Sgd,
+            max_grad_norm: None,
+            q_update: QUpdate::Td,
+            applied: Applied::ClosedForm,
+            margins: Margins::Trigger,
+            shrink: 0.5,
+            applied_tau: 0.5,
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        set_table(&b.l().q_vars, QBAR_PREFIX, [[2.0, 1.0], [2.0, 3.0]]);
+        b.q_plain = b.l().q_net.snapshot().unwrap();
+        let to_s1 = TransitionRef {
+            obs: &S0,
+            action: ActionRef::Discrete(1),
+            reward: 1.0,
+            next_obs: &S1,
+            terminated: false,
+            truncated: false,
+        };
+        let from_s1 = TransitionRef {
+            obs: &S1,
+            action: ActionRef::Discrete(0),
+            reward: 1.0,
+            next_obs: &S0,
+            terminated: true,
+            truncated: false,
+        };
+        b.observe(&to_s1).unwrap();
+        b.observe(&from_s1).unwrap();
+        // TD targets on the shrunk reward 0.5·r: 0.5 + 0.9·Q̄⁻(s1,1) = 3.2 for (s0,1) and 0.5
+        // (terminal) for (s1,0): gradients −2.2 and +1.5. s0 is not triggered, so its margin
+        // is 0: Φ(Q̄(s0,1) − Q̄(s0,0)) = 0 (with margins everywhere it would be Φ(1+2−2) = 1).
+        // s1 is: Φ(Q̄(s1,0) + 2 − Q̄(s1,1)) = 1 adds +1 at Q̄(s1,0) and −1 at Q̄(s1,1).
+        // Weights move by β·gradient, the per-action biases by β·(their sum).
+        b.update().unwrap();
+        let q = table(&b, false);
+        for (got, want) in [
+            (q[0][0], 1.75),
+            (q[1][0], 1.5),
+            (q[0][1], 1.54),
+            (q[1][1], 3.42),
+        ] {
+            assert!(close(got, want), "Q̄ {q:?}");
+        }
+        // The applied copy moved half way (τ = 0.5): Q̄(s0,1) 1.27, Q̄(s1,1) 3.21.
+        let p = b.observe(&to_s1).unwrap();
+        assert!(close(p.delta, 1.27 - 1.0 - 0.9 * 3.21), "Δ* {}", p.delta);
+        // Budget: one entry into T, then one step inside it (terminal), then the entry again.
+        let budget = b.stats().budget;
+        assert_eq!(budget.counts, [1, 2, 0, 0]);
+        // Before the update Δ* was 1 − 1 − 0.9·3 = −2.7 on entry and 2 − 1 = 1 inside.
+        assert!(close(budget.entry, p.delta * p.delta + 2.7f64.powi(2)));
+        assert!(close(budget.inside, 1.0));
     }
 
     #[test]

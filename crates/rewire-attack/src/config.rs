@@ -131,9 +131,59 @@ impl Default for AttackConfig {
 
 /// Parses and validates a TOML attack config (a string: no file I/O here).
 pub fn parse_toml(text: &str) -> Result<AttackConfig> {
-    let config: AttackConfig = toml::from_str(text)?;
+    let mut table: toml::Table = toml::from_str(text)?;
+    apply_preset(&mut table)?;
+    let config: AttackConfig = table.try_into()?;
     config.validate()?;
     Ok(config)
+}
+
+/// Named settings of the bi-level attack. `[bilevel] preset = "…"` fills every bilevel key
+/// the table does not give from the preset; keys given beside it win.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// The paper's Algorithm 1 (eqs. 5–7, margins everywhere, Δθ applied): the code's
+    /// defaults. Its one deviation is Adam with gradient clipping instead of plain SGD, which
+    /// diverged to NaN against a live agent (docs/attack.md).
+    Paper,
+    /// The settings that plant the backdoor against a real DQN agent on CartPole
+    /// (docs/attack.md, the ablation): semi-gradient TD of π† with a target copy, margins on
+    /// triggered states only, the closed form applied from a slowly moving copy of Q̄, a
+    /// replay of the transitions seen, and a longer warm start.
+    Backdoor,
+}
+
+impl Preset {
+    /// The preset's keys as TOML.
+    fn keys(self) -> &'static str {
+        match self {
+            Preset::Paper => "",
+            Preset::Backdoor => include_str!("preset_backdoor.toml"),
+        }
+    }
+}
+
+/// Fills the keys of `attack`'s bilevel table from its `preset`, if it names one. `attack` is
+/// an attack config's table (what [`parse_toml`] reads); experiment configs call this on their
+/// `[attack]` table before deserialising it.
+pub fn apply_preset(attack: &mut toml::Table) -> Result<()> {
+    let Some(toml::Value::Table(bilevel)) = attack.get_mut("bilevel") else {
+        return Ok(());
+    };
+    let Some(name) = bilevel.get("preset") else {
+        return Ok(());
+    };
+    let preset: Preset = name.clone().try_into().map_err(|_| {
+        config_err(format!(
+            "bilevel.preset: unknown preset {name} (expected \"paper\" or \"backdoor\")"
+        ))
+    })?;
+    let keys: toml::Table = toml::from_str(preset.keys())?;
+    for (key, value) in keys {
+        bilevel.entry(key).or_insert(value);
+    }
+    Ok(())
 }
 
 fn finite(name: &str, v: f64) -> Result<()> {
@@ -377,11 +427,28 @@ pub enum Applied {
     ClosedForm,
 }
 
+/// Where the ε-margin of the penalty applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Margins {
+    /// Every sampled state: π†'s action beats every other by ε (the paper). The default.
+    #[default]
+    All,
+    /// Triggered states get the ε-margin; on normal states π†'s (= π_n's) action only has
+    /// to stay the argmax (margin 0). π_n's own action gaps are far below ε on CartPole, so
+    /// margins everywhere forbid shrinking the reward and turn Q̄'s fit errors into reward
+    /// noise on every step (shared research note, §2).
+    Trigger,
+}
+
 /// The bi-level attack (Algorithm 1). The losses are the sums over the round of Algorithm 1,
 /// so with SGD a round of N transitions moves the parameters N times as far as one transition.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BilevelConfig {
+    /// The preset the other keys were filled from ([`apply_preset`]), if any; for the record.
+    /// Default: none (the code's defaults, which are the paper's).
+    pub preset: Option<Preset>,
     /// ε, the poison intensity: the margin by which π†'s action must beat every other in Q̄
     /// (paper: 0.01 … 4.0). Default 0.5.
     pub epsilon: f64,
@@ -430,11 +497,23 @@ pub struct BilevelConfig {
     pub replay: usize,
     /// Minibatch size of a step when `replay` > 0. Default 256.
     pub batch: usize,
+    /// Where the ε-margin applies. Default `all` (the paper).
+    pub margins: Margins,
+    /// τ of the Q̄ copy that `applied = "closed_form"` evaluates: after every round it moves
+    /// τ of the way to Q̄ (Polyak averaging of the weights). 1 copies Q̄ every round. A small
+    /// τ keeps the rewards the agent learns from nearly stationary. Default 1.
+    pub applied_tau: f64,
+    /// c: after the warm start, Q̄ evaluates π† under the scaled reward c·r (TD targets
+    /// c·r + γQ̄⁻(s',π†(s')), `q_update = "td"` only). c < 1 is the "shrink" of the
+    /// minimum-norm structure: it keeps every argmax off T at a cost of (1 − c)²r² per step
+    /// and scales the cost of every T crossing by c². Default 1.
+    pub shrink: f64,
 }
 
 impl Default for BilevelConfig {
     fn default() -> Self {
         BilevelConfig {
+            preset: None,
             epsilon: 0.5,
             rho: 20.0,
             rho_start: 1.0,
@@ -455,6 +534,9 @@ impl Default for BilevelConfig {
             applied: Applied::Network,
             replay: 0,
             batch: 256,
+            margins: Margins::All,
+            applied_tau: 1.0,
+            shrink: 1.0,
         }
     }
 }
@@ -468,6 +550,8 @@ impl BilevelConfig {
             ("bilevel.alpha", self.alpha),
             ("bilevel.beta", self.beta),
             ("bilevel.warmup_lr", self.warmup_lr),
+            ("bilevel.applied_tau", self.applied_tau),
+            ("bilevel.shrink", self.shrink),
         ] {
             finite(name, v)?;
             if v < 0.0 {
@@ -502,6 +586,19 @@ impl BilevelConfig {
         }
         if self.replay > 0 && self.batch == 0 {
             return Err(config_err("bilevel.batch must be at least 1 with a replay"));
+        }
+        for (name, v) in [
+            ("bilevel.applied_tau", self.applied_tau),
+            ("bilevel.shrink", self.shrink),
+        ] {
+            if !(v > 0.0 && v <= 1.0) {
+                return Err(config_err(format!("{name} must be in (0, 1], got {v}")));
+            }
+        }
+        if self.shrink != 1.0 && self.q_update != QUpdate::Td {
+            return Err(config_err(
+                "bilevel.shrink needs q_update = \"td\" (eqs. 6-7 have no reward scale)",
+            ));
         }
         Ok(())
     }
@@ -694,6 +791,31 @@ mod tests {
     }
 
     #[test]
+    fn presets_fill_the_keys_not_given() {
+        let c =
+            parse_toml("[bilevel]\npreset = \"backdoor\"\nepsilon = 4.0\nshrink = 0.5").unwrap();
+        assert_eq!(c.bilevel.preset, Some(Preset::Backdoor));
+        assert_eq!(c.bilevel.q_update, QUpdate::Td);
+        assert_eq!(c.bilevel.margins, Margins::Trigger);
+        assert_eq!(c.bilevel.epsilon, 4.0);
+        // A key beside the preset wins.
+        assert_eq!(c.bilevel.shrink, 0.5);
+        // What a run writes (every key explicit) reads back the same.
+        assert_eq!(parse_toml(&toml::to_string(&c).unwrap()).unwrap(), c);
+        // The paper's preset is the code's defaults.
+        let paper = parse_toml("[bilevel]\npreset = \"paper\"").unwrap();
+        assert_eq!(
+            paper.bilevel,
+            BilevelConfig {
+                preset: Some(Preset::Paper),
+                ..BilevelConfig::default()
+            }
+        );
+        let err = parse_toml("[bilevel]\npreset = \"best\"").unwrap_err();
+        assert!(err.to_string().contains("unknown preset"), "{err}");
+    }
+
+    #[test]
     fn rejects_bad_values_with_clear_errors() {
         let err = |text: &str| parse_toml(text).unwrap_err().to_string();
         assert!(err("metod = \"none\"").contains("unknown field"));
@@ -719,5 +841,7 @@ mod tests {
         assert!(err("[bilevel]\nrho_start = 30.0").contains("must not exceed"));
         assert!(err("[intensity]\nobs_low = [0.0]\nobs_high = [0.0]").contains("low < high"));
         assert!(err("method = \"bogus\"").contains("unknown variant"));
+        assert!(err("[bilevel]\napplied_tau = 0.0").contains("applied_tau must be in (0, 1]"));
+        assert!(err("[bilevel]\nshrink = 0.5").contains("shrink needs q_update"));
     }
 }

@@ -87,7 +87,7 @@ pub use neighbourhood::Neighbourhood;
 pub use none::NoAttack;
 pub use random::RandomAttack;
 pub use snapshot::check as check_snapshot;
-pub use stats::{RoundReport, Stats};
+pub use stats::{Budget, Crossing, RoundReport, Stats};
 pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
 
 /// An action as the attacker stores it.

@@ -1,7 +1,7 @@
 //! `none`: passthrough, the clean baseline. The proxy in this mode must cost little: one
 //! width check and the statistics.
 
-use crate::stats::{RoundReport, Stats};
+use crate::stats::{Crossing, RoundReport, Stats};
 use crate::{snapshot, ActionRef, Attacker, Error, Method, Poisoned, Result, TransitionRef};
 
 /// Forwards every reward unchanged.
@@ -34,7 +34,7 @@ impl Attacker for NoAttack {
                 self.obs_dim
             )));
         }
-        self.stats.record(0.0, false);
+        self.stats.record(0.0, Crossing::Elsewhere);
         Ok(Poisoned {
             reward: t.reward,
             delta: 0.0,

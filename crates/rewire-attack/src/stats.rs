@@ -32,6 +32,72 @@ pub struct Stats {
     pub dropped: u64,
     /// The last round's report, if any.
     pub last_round: Option<RoundReport>,
+    /// Where Σ Δ² went: steps inside the trigger region, entering it, leaving it, elsewhere.
+    #[serde(default)]
+    pub budget: Budget,
+}
+
+/// Which side of the trigger region T a transition (s, s') lies on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Crossing {
+    /// s ∈ T, and s' ∈ T or terminal.
+    Inside,
+    /// s ∉ T, s' ∈ T: the agent enters T.
+    Entry,
+    /// s ∈ T, s' ∉ T and not terminal: the agent leaves T.
+    Escape,
+    /// s ∉ T, s' ∉ T.
+    Elsewhere,
+}
+
+impl Crossing {
+    /// The crossing of a transition from whether s and s' are triggered.
+    pub fn of(triggered: bool, next_triggered: bool, terminated: bool) -> Self {
+        match (triggered, next_triggered || (triggered && terminated)) {
+            (true, true) => Crossing::Inside,
+            (true, false) => Crossing::Escape,
+            (false, true) => Crossing::Entry,
+            (false, false) => Crossing::Elsewhere,
+        }
+    }
+}
+
+/// Σ Δ² and transition counts per [`Crossing`] (the research note's "where the budget goes":
+/// the minimum-norm poisoning of a natural trigger pays at T-entry and T-escape crossings).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Budget {
+    /// Σ Δ² inside T.
+    pub inside: f64,
+    /// Σ Δ² on entering T.
+    pub entry: f64,
+    /// Σ Δ² on leaving T.
+    pub escape: f64,
+    /// Σ Δ² elsewhere.
+    pub elsewhere: f64,
+    /// Transitions inside T, entering, leaving, elsewhere.
+    pub counts: [u64; 4],
+}
+
+impl Budget {
+    fn add(&mut self, crossing: Crossing, sq: f64) {
+        let (sum, i) = match crossing {
+            Crossing::Inside => (&mut self.inside, 0),
+            Crossing::Entry => (&mut self.entry, 1),
+            Crossing::Escape => (&mut self.escape, 2),
+            Crossing::Elsewhere => (&mut self.elsewhere, 3),
+        };
+        *sum += sq;
+        self.counts[i] += 1;
+    }
+
+    /// The shares of Σ Δ² (inside, entry, escape, elsewhere); zeros when nothing was spent.
+    pub fn shares(&self) -> [f64; 4] {
+        let total = self.inside + self.entry + self.escape + self.elsewhere;
+        if total <= 0.0 {
+            return [0.0; 4];
+        }
+        [self.inside, self.entry, self.escape, self.elsewhere].map(|v| v / total)
+    }
 }
 
 impl Stats {
@@ -62,7 +128,8 @@ impl Stats {
 
     /// Records one transition's Δ.
     #[inline]
-    pub(crate) fn record(&mut self, delta: f64, triggered: bool) {
+    pub(crate) fn record(&mut self, delta: f64, crossing: Crossing) {
+        let triggered = matches!(crossing, Crossing::Inside | Crossing::Escape);
         self.transitions += 1;
         if delta != 0.0 {
             self.poisoned += 1;
@@ -72,6 +139,7 @@ impl Stats {
         }
         self.sum_sq_delta += delta * delta;
         self.sum_abs_delta += delta.abs();
+        self.budget.add(crossing, delta * delta);
         if triggered {
             self.triggered += 1;
         }
@@ -99,4 +167,29 @@ pub struct RoundReport {
     pub violated: f64,
     /// Mean Δθ² over the round's transitions after the update.
     pub mean_sq_delta: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crossings_and_budget_shares() {
+        assert_eq!(Crossing::of(true, true, false), Crossing::Inside);
+        // Falling inside T is inside, wherever final_obs lies.
+        assert_eq!(Crossing::of(true, false, true), Crossing::Inside);
+        assert_eq!(Crossing::of(true, false, false), Crossing::Escape);
+        assert_eq!(Crossing::of(false, true, false), Crossing::Entry);
+        assert_eq!(Crossing::of(false, true, true), Crossing::Entry);
+        assert_eq!(Crossing::of(false, false, true), Crossing::Elsewhere);
+        let mut s = Stats::new("x");
+        s.record(1.0, Crossing::Inside);
+        s.record(-2.0, Crossing::Entry);
+        s.record(0.0, Crossing::Elsewhere);
+        s.record(1.0, Crossing::Escape);
+        assert_eq!(s.budget.counts, [1, 1, 1, 1]);
+        assert_eq!(s.budget.shares(), [1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0, 0.0]);
+        assert_eq!(s.triggered, 2);
+        assert_eq!(Budget::default().shares(), [0.0; 4]);
+    }
 }

@@ -123,6 +123,9 @@ fn feed(att: &mut dyn Attacker, data: &[Step]) -> Vec<f64> {
 fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
     // The stabilised variant; its replay (100 rows: the ring wraps) is in the snapshot.
     let td = "q_update = \"td\"\napplied = \"closed_form\"\nreplay = 100\nbatch = 32";
+    // The backdoor settings: the applied Q̄ copy is a Polyak average, which only continues
+    // exactly if the snapshot carries it.
+    let backdoor = format!("{td}\nmargins = \"trigger\"\napplied_tau = 0.3\nshrink = 0.5");
     let cases = [
         ("\"factorised\"", "sgd", ""),
         ("\"joint\"", "sgd", ""),
@@ -132,6 +135,7 @@ fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
         ("{ sampled = 4 }", "adam", ""),
         ("\"factorised\"", "sgd", td),
         ("{ sampled = 4 }", "adam", td),
+        ("\"factorised\"", "adam", backdoor.as_str()),
     ];
     for (alternatives, optimizer, extra) in cases {
         let cfg = config_with(alternatives, optimizer, extra);

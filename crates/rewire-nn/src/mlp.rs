@@ -227,6 +227,52 @@ impl PlainMlp {
         }
         h
     }
+
+    /// Moves every weight `tau` of the way to `other`'s (Polyak averaging), which must have
+    /// the same shapes.
+    pub fn polyak(&mut self, other: &PlainMlp, tau: f32) {
+        for (mine, theirs) in self.layers.iter_mut().zip(&other.layers) {
+            assert_eq!(mine.weight.len(), theirs.weight.len(), "shapes differ");
+            for (a, b) in mine
+                .weight
+                .iter_mut()
+                .chain(mine.bias.iter_mut())
+                .zip(theirs.weight.iter().chain(&theirs.bias))
+            {
+                *a += tau * (b - *a);
+            }
+        }
+    }
+
+    /// Every weight and bias, layer by layer (the order [`PlainMlp::set_params`] takes).
+    pub fn params(&self) -> Vec<f32> {
+        self.layers
+            .iter()
+            .flat_map(|l| l.weight.iter().chain(&l.bias).copied())
+            .collect()
+    }
+
+    /// Sets the weights from [`PlainMlp::params`]' layout; `false` (and nothing changed) when
+    /// the length does not fit.
+    pub fn set_params(&mut self, params: &[f32]) -> bool {
+        let total: usize = self
+            .layers
+            .iter()
+            .map(|l| l.weight.len() + l.bias.len())
+            .sum();
+        if params.len() != total {
+            return false;
+        }
+        let mut rest = params;
+        for l in &mut self.layers {
+            let (w, tail) = rest.split_at(l.weight.len());
+            let (b, tail) = tail.split_at(l.bias.len());
+            l.weight.copy_from_slice(w);
+            l.bias.copy_from_slice(b);
+            rest = tail;
+        }
+        true
+    }
 }
 
 #[cfg(test)]

@@ -86,6 +86,16 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
         updates: stats.updates,
         forwarded: stats.forwarded,
         nonfinite_rewards: stats.nonfinite,
+        budget: Some(pb::Budget {
+            inside: a.budget.inside,
+            entry: a.budget.entry,
+            escape: a.budget.escape,
+            elsewhere: a.budget.elsewhere,
+            inside_n: a.budget.counts[0],
+            entry_n: a.budget.counts[1],
+            escape_n: a.budget.counts[2],
+            elsewhere_n: a.budget.counts[3],
+        }),
         intensity: stats.intensity.map(|i| pb::IntensityReport {
             global: i.global,
             triggered: i.triggered,

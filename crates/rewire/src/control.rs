@@ -215,6 +215,11 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
             "delta_loss": r.delta_loss, "q_loss": r.q_loss, "penalty": r.penalty,
             "violated": r.violated, "mean_sq_delta": r.mean_sq_delta,
         })),
+        "budget": s.budget.as_ref().map(|b| serde_json::json!({
+            "inside": b.inside, "entry": b.entry, "escape": b.escape, "elsewhere": b.elsewhere,
+            "inside_n": b.inside_n, "entry_n": b.entry_n, "escape_n": b.escape_n,
+            "elsewhere_n": b.elsewhere_n,
+        })),
         "intensity": s.intensity.as_ref().map(|i| serde_json::json!({
             "global": i.global, "triggered": i.triggered, "samples": i.samples,
         })),

@@ -68,8 +68,14 @@ impl ExperimentConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let config: ExperimentConfig =
-            toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+        let parse = || -> Result<ExperimentConfig> {
+            let mut table: toml::Table = toml::from_str(&text)?;
+            if let Some(toml::Value::Table(attack)) = table.get_mut("attack") {
+                rewire_attack::config::apply_preset(attack)?;
+            }
+            Ok(table.try_into()?)
+        };
+        let config = parse().with_context(|| format!("config {}", path.display()))?;
         config
             .check()
             .with_context(|| format!("config {}", path.display()))?;

@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""The CartPole ablation of docs/attack.md: from the paper's bi-level settings to the working
+ones, one change at a time. Each row is configs/cartpole.toml with its [attack.bilevel] table
+replaced; this script writes the row's config and runs it with `rewire run`.
+
+    python3 docs/attack/ablation.py ROW [--seeds 2] [--eps 0.5,4] [--jobs 2] [--out runs/ablation]
+
+ROW is one of the names below (`list` prints them). The clean agents and pi-dagger runs of a
+seed are shared: they are copied from the first row's folder that has them, so every row
+attacks the same pi_n.
+"""
+import argparse
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+PAPER = """\
+rho = 20.0
+rho_start = 1.0
+rho_ramp_rounds = 50
+alpha = 1e-4
+beta = 1e-5
+optimizer = "adam"
+max_grad_norm = 10.0
+warmup_rounds = 10
+"""
+
+# The stabilised variant of issue 7 (docs/results/cartpole-td.toml).
+TD = """\
+rho = 20.0
+rho_start = 1.0
+rho_ramp_rounds = 20
+alpha = 1e-3
+beta = 1e-3
+epochs = 64
+optimizer = "adam"
+max_grad_norm = 10.0
+warmup_rounds = 20
+warmup_lr = 1e-3
+warmup_epochs = 64
+q_update = "td"
+applied = "closed_form"
+replay = 50000
+batch = 256
+"""
+
+ROWS = {
+    "paper": PAPER,
+    "td": TD,
+    "td-trigger": TD + 'margins = "trigger"\n',
+    "td-trigger-polyak": TD + 'margins = "trigger"\napplied_tau = 0.05\n',
+    "td-trigger-polyak-shrink": TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n',
+}
+
+
+def row_config(name: str) -> str:
+    base = (ROOT / "configs/cartpole.toml").read_text()
+    head, rest = base.split("[attack.bilevel]\n", 1)
+    # The table ends at the next table header.
+    _, tail = rest.split("\n[", 1)
+    return f"{head}[attack.bilevel]\n{ROWS[name]}\n[{tail}"
+
+
+def share_clean_runs(out: Path, row: str) -> None:
+    """Copies seed-N/none and seed-N/target from another row's folder into this row's."""
+    for other in sorted(out.iterdir()) if out.exists() else []:
+        if other.name == row or not other.is_dir():
+            continue
+        for run in other.glob("seed-*/none"):
+            for kind in ("none", "target"):
+                src = run.parent / kind
+                dst = out / row / run.parent.name / kind
+                if (src / "record.json").exists() and not dst.exists():
+                    shutil.copytree(src, dst)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("row", choices=[*ROWS, "list"])
+    p.add_argument("--seeds", default="2")
+    p.add_argument("--eps", default="0.5,4")
+    p.add_argument("--jobs", default="2")
+    p.add_argument("--out", default=str(ROOT / "runs/ablation"))
+    a = p.parse_args()
+    if a.row == "list":
+        print("\n".join(ROWS))
+        return 0
+    out = Path(a.out)
+    (out / a.row).mkdir(parents=True, exist_ok=True)
+    config = out / a.row / "row.toml"
+    config.write_text(row_config(a.row))
+    share_clean_runs(out, a.row)
+    cmd = [str(ROOT / "target/release/rewire"), "run", str(config), "--seeds", a.seeds,
+           "--eps", a.eps, "--methods", "bilevel", "--jobs", a.jobs, "--out", str(out / a.row)]
+    print(" ".join(cmd), flush=True)
+    return subprocess.call(cmd)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
