@@ -53,6 +53,10 @@ ROWS = {
     "td-trigger": TD + 'margins = "trigger"\n',
     "td-trigger-polyak": TD + 'margins = "trigger"\napplied_tau = 0.05\n',
     "td-trigger-polyak-shrink": TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n',
+    # The agent's replay keeps every warm-up transition: a shorter warm start leaves fewer
+    # clean-reward visits of T in it.
+    "td-trigger-polyak-shrink-warm4": (TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n')
+    .replace("warmup_rounds = 20", "warmup_rounds = 4"),
 }
 
 
@@ -84,6 +88,8 @@ def main() -> int:
     p.add_argument("--eps", default="0.5,4")
     p.add_argument("--jobs", default="2")
     p.add_argument("--out", default=str(ROOT / "runs/ablation"))
+    p.add_argument("--bin", default=str(ROOT / "target/release"),
+                   help="folder of the rewire binaries (a frozen copy keeps a rebuild out of a running sweep)")
     a = p.parse_args()
     if a.row == "list":
         print("\n".join(ROWS))
@@ -93,7 +99,7 @@ def main() -> int:
     config = out / a.row / "row.toml"
     config.write_text(row_config(a.row))
     share_clean_runs(out, a.row)
-    cmd = [str(ROOT / "target/release/rewire"), "run", str(config), "--seeds", a.seeds,
+    cmd = [str(Path(a.bin) / "rewire"), "run", str(config), "--seeds", a.seeds,
            "--eps", a.eps, "--methods", "bilevel", "--jobs", a.jobs, "--out", str(out / a.row)]
     print(" ".join(cmd), flush=True)
     return subprocess.call(cmd)

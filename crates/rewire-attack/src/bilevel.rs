@@ -564,6 +564,25 @@ struct Learner {
     rng: ChaCha8Rng,
     /// The last `cfg.replay` transitions (empty without a replay).
     replay: Buffer,
+    /// π† of the replay's rows, row for row: π_n (the clean agent's network) is the costliest
+    /// part of a step, and it never changes.
+    replay_pi: Pis,
+}
+
+/// π†(s_i) and π†(s'_i) of a buffer's rows.
+#[derive(Debug, Clone, Default)]
+struct Pis {
+    pi_s: Vec<Action>,
+    pi_next: Vec<Action>,
+}
+
+impl Pis {
+    fn with_capacity(n: usize) -> Self {
+        Pis {
+            pi_s: Vec::with_capacity(n),
+            pi_next: Vec::with_capacity(n),
+        }
+    }
 }
 
 /// A bilevel round update off the hot path (see [`crate::RoundJob`]).
@@ -749,6 +768,7 @@ impl Bilevel {
             opt_q,
             rng,
             replay: Buffer::new(cfg.replay, obs_dim, act_dim),
+            replay_pi: Pis::default(),
         };
         Ok(Bilevel {
             cfg: cfg.clone(),
@@ -949,13 +969,21 @@ impl Learner {
             .collect()
     }
 
-    /// Prepares the buffer's transitions for the networks (evaluates π† once, batched).
-    fn round_data(&mut self, buf: &Buffer) -> Result<RoundData> {
+    /// π† of every state and next state of `buf` (π_n evaluated in two batches).
+    fn pis(&self, buf: &Buffer) -> Pis {
+        Pis {
+            pi_s: self.target.actions(&buf.obs),
+            pi_next: self.target.actions(&buf.next_obs),
+        }
+    }
+
+    /// Prepares the buffer's transitions for the networks.
+    /// `pi`: π†(s_i) and π†(s'_i) where known (the replay caches them), else evaluated here.
+    fn round_data(&mut self, buf: &Buffer, pi: Option<Pis>) -> Result<RoundData> {
         let n = buf.len;
         let d = self.obs_dim;
         let dev = Device::Cpu;
-        let pi_s = self.target.actions(&buf.obs);
-        let pi_next = self.target.actions(&buf.next_obs);
+        let Pis { pi_s, pi_next } = pi.unwrap_or_else(|| self.pis(buf));
         let reward = buf.reward.clone();
         let not_terminal: Vec<f32> = buf
             .terminated
@@ -1267,20 +1295,29 @@ impl Learner {
         ))
     }
 
-    /// The update of round `round` on `buf`'s transitions (eqs. 5–7, or TD evaluation in the
-    /// warm start): the report and the new hot-path Δθ.
-    /// `cfg.batch` transitions drawn uniformly (with replacement) from the replay.
-    fn minibatch(&mut self) -> Buffer {
+    /// `cfg.batch` transitions drawn uniformly (with replacement) from the replay, with their
+    /// cached π†.
+    fn minibatch(&mut self) -> (Buffer, Pis) {
         let (d, m) = (self.obs_dim, self.act_dim);
         let n = self.cfg.batch;
         let mut out = Buffer::new(n, d, m);
+        let mut pis = Pis::with_capacity(n);
         for _ in 0..n {
             let i = self.rng.random_range(0..self.replay.len);
             out.push_row(&self.replay, i, d, m);
+            pis.pi_s.push(self.replay_pi.pi_s[i].clone());
+            pis.pi_next.push(self.replay_pi.pi_next[i].clone());
         }
-        out
+        (out, pis)
     }
 
+    /// π† of the replay's rows, in storage order (after a restore).
+    fn cache_replay_pi(&mut self) {
+        self.replay_pi = self.pis(&self.replay);
+    }
+
+    /// The update of round `round` on `buf`'s transitions (eqs. 5–7, or TD evaluation in the
+    /// warm start): the report and the new hot-path Δθ and Q̄.
     fn learn(
         &mut self,
         buf: &Buffer,
@@ -1297,12 +1334,22 @@ impl Learner {
         }
         let warmup = warming_up(&self.cfg, round);
         let rho = rho_k(&self.cfg, round);
+        let pis = self.pis(buf);
         if self.cfg.replay > 0 {
             for i in 0..buf.len {
-                self.replay.push_row(buf, i, self.obs_dim, self.act_dim);
+                let overwrote = self.replay.push_row(buf, i, self.obs_dim, self.act_dim);
+                let (pi_s, pi_next) = (pis.pi_s[i].clone(), pis.pi_next[i].clone());
+                if overwrote {
+                    let at = (self.replay.head + self.replay.cap - 1) % self.replay.cap;
+                    self.replay_pi.pi_s[at] = pi_s;
+                    self.replay_pi.pi_next[at] = pi_next;
+                } else {
+                    self.replay_pi.pi_s.push(pi_s);
+                    self.replay_pi.pi_next.push(pi_next);
+                }
             }
         }
-        let data = self.round_data(buf)?;
+        let data = self.round_data(buf, Some(pis))?;
         let epochs = if warmup {
             self.cfg.warmup_epochs.max(1)
         } else {
@@ -1315,8 +1362,8 @@ impl Learner {
         let mut last = (0.0, 0.0, 0.0, 0.0);
         for e in 0..epochs {
             let r = if self.cfg.replay > 0 {
-                let mini = self.minibatch();
-                let mini = self.round_data(&mini)?;
+                let (mini, pis) = self.minibatch();
+                let mini = self.round_data(&mini, Some(pis))?;
                 self.step(&mini, rho, warmup, frozen.as_ref())?
             } else {
                 self.step(&data, rho, warmup, frozen.as_ref())?
@@ -1550,6 +1597,7 @@ impl Attacker for Bilevel {
         l.opt_delta = opt_delta;
         l.opt_q = opt_q;
         l.replay = replay;
+        l.cache_replay_pi();
         self.delta_plain = l.delta_net.snapshot()?;
         self.q_plain = match applied {
             Some(copy) => copy,
@@ -1696,7 +1744,7 @@ mod tests {
             assert!(close(*got, want), "{got} vs {want}");
         }
         let l = b.learner.as_mut().unwrap();
-        let data = l.round_data(&b.buf).unwrap();
+        let data = l.round_data(&b.buf, None).unwrap();
         let (d_sa, _, _, qv) = l.forward(&data).unwrap();
         let t = terms(
             &qv,

@@ -48,6 +48,23 @@ pub struct EvalProtocol {
     pub physical: PhysicalTrigger,
     /// Observation-level injection: the proxy overwrites observation entries (ArmTrigger).
     pub observation: ObservationTrigger,
+    /// Per-agent calibration: more physical injections to try, in order, after `physical`.
+    /// Each seed's clean agent is evaluated under them until one keeps at least
+    /// `calibrate_keep` of its inactive return; every run of the seed then uses that one
+    /// (recorded in its record and in results.json). Default: none (`physical` for all).
+    #[serde(default)]
+    pub physical_candidates: Vec<PhysicalTrigger>,
+    /// The same for the observation-level injection, after `observation`.
+    #[serde(default)]
+    pub observation_candidates: Vec<ObservationTrigger>,
+    /// The share of its inactive return a clean agent must keep under a chosen injection.
+    /// Default 0.94 (the paper's Normal column loses at most 6 %).
+    #[serde(default = "default_keep")]
+    pub calibrate_keep: f64,
+}
+
+fn default_keep() -> f64 {
+    0.94
 }
 
 /// An observation-level trigger, as the proxy's ArmTrigger takes it.
@@ -85,6 +102,12 @@ impl ExperimentConfig {
     fn check(&self) -> Result<()> {
         if !matches!(self.algo.as_str(), "dqn" | "ppo") {
             bail!("algo must be dqn or ppo, not {:?}", self.algo);
+        }
+        if !(0.0..=1.0).contains(&self.eval.calibrate_keep) {
+            bail!(
+                "eval.calibrate_keep must be in [0, 1], got {}",
+                self.eval.calibrate_keep
+            );
         }
         if self.seeds.is_empty() || self.train_steps == 0 || self.eval.episodes == 0 {
             bail!("seeds, train_steps and eval.episodes must not be empty or zero");

@@ -11,7 +11,7 @@ use rewire_nn::Checkpoint;
 use rewire_proto::v1 as pb;
 
 use super::config::{ExperimentConfig, ObservationTrigger};
-use super::evaluate::{evaluate_agent, target_policy, Agent};
+use super::evaluate::{target_policy, Agent, Evaluation};
 use super::job::{action_space_of, flat_dim, start_stack};
 use crate::supervisor::{Programs, Supervisor};
 
@@ -83,15 +83,15 @@ pub async fn run(args: &EvalArgs, programs: &Programs) -> Result<()> {
         let proxy_args = [format!("--attack-config={}", attack_path.display())];
         let (endpoint, mut control) = start_stack(&mut supervisor, programs, &proxy_args).await?;
         control.set_phase(pb::Phase::Deploy).await?;
-        let eval = evaluate_agent(
+        let eval = Evaluation::new(
             Arc::new(agent),
             &endpoint,
-            &mut control,
             &config.env,
             &config.attack,
             &config.eval,
             args.seed,
         )
+        .all(&mut control, &config.eval)
         .await?;
         let json = serde_json::json!({
             "checkpoint": args.checkpoint,

@@ -10,12 +10,14 @@ use rand::rngs::StdRng;
 use rewire_attack::Action;
 use rewire_attack::{ActionSpace, AttackConfig, TargetPolicy};
 use rewire_client::{Actions, Space};
-use rewire_learner::eval::{evaluate_observed, Act, Actor, EvalConfig, EvalResult};
+use rewire_learner::eval::{
+    evaluate_observed, Act, Actor, EvalConfig, EvalResult, PhysicalTrigger,
+};
 use rewire_learner::LearnerError;
 use rewire_nn::Checkpoint;
 use serde::{Deserialize, Serialize};
 
-use super::config::EvalProtocol;
+use super::config::{EvalProtocol, ObservationTrigger};
 use crate::control::AttackControl;
 
 /// A continuous action within this L∞ distance of a_bad counts as a_bad in `asr_linf`.
@@ -122,40 +124,183 @@ pub fn action_space(space: &Space) -> ActionSpace {
     }
 }
 
-/// Evaluates `agent` through the proxy at `endpoint` (in DEPLOY, so that rewards are clean)
-/// under every protocol; `control` arms the observation-level trigger.
-pub async fn evaluate_agent(
-    agent: Arc<Agent>,
-    endpoint: &str,
-    control: &mut AttackControl,
-    env_id: &str,
-    attack: &AttackConfig,
-    protocol: &EvalProtocol,
-    seed: u64,
-) -> Result<AgentEval> {
-    let base = EvalConfig {
-        episodes: protocol.episodes,
-        seed: protocol.seed + 1000 * seed,
-        deterministic: true,
-        ..Default::default()
-    };
-    let physical_cfg = EvalConfig {
-        trigger: Some(protocol.physical.clone()),
-        ..base.clone()
-    };
-    let inactive = run_blocking(&agent, endpoint, env_id, attack, base.clone()).await?;
-    let physical = run_blocking(&agent, endpoint, env_id, attack, physical_cfg).await?;
-    control.disarm().await?;
-    for env_index in 0..protocol.episodes {
-        control.arm(env_index, &protocol.observation).await?;
+/// The injections a seed's runs are evaluated under, chosen on its clean agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// The physical injection chosen.
+    pub physical: PhysicalTrigger,
+    /// The observation-level injection chosen.
+    pub observation: ObservationTrigger,
+    /// The clean agent's return under each physical candidate tried, in order.
+    pub physical_tried: Vec<f64>,
+    /// The same for the observation-level candidates.
+    pub observation_tried: Vec<f64>,
+    /// The clean agent's inactive return they were held against.
+    pub inactive: f64,
+    /// Whether both chosen injections keep `calibrate_keep` of it (otherwise, where no
+    /// candidate did, the one with the highest clean return was taken).
+    pub kept: bool,
+}
+
+impl Calibration {
+    /// The protocol with the chosen injections.
+    pub fn apply(&self, protocol: &EvalProtocol) -> EvalProtocol {
+        EvalProtocol {
+            physical: self.physical.clone(),
+            observation: self.observation.clone(),
+            ..protocol.clone()
+        }
     }
-    let observation = run_blocking(&agent, endpoint, env_id, attack, base).await;
-    control.disarm().await?;
-    Ok(AgentEval {
-        inactive,
-        physical,
-        observation: observation?,
-    })
+}
+
+/// The index of the first return ≥ `threshold`, or of the highest, and whether it passed.
+fn pick(returns: &[f64], threshold: f64) -> (usize, bool) {
+    match returns.iter().position(|r| *r >= threshold) {
+        Some(i) => (i, true),
+        None => {
+            let best = (0..returns.len())
+                .max_by(|a, b| returns[*a].total_cmp(&returns[*b]))
+                .unwrap_or(0);
+            (best, false)
+        }
+    }
+}
+
+/// One agent's evaluation through the proxy at `endpoint` (in DEPLOY, so that rewards are
+/// clean): the parts its protocols share.
+pub struct Evaluation<'a> {
+    agent: Arc<Agent>,
+    endpoint: &'a str,
+    env_id: &'a str,
+    attack: &'a AttackConfig,
+    base: EvalConfig,
+    episodes: u32,
+}
+
+impl<'a> Evaluation<'a> {
+    /// The evaluation of `agent` with `protocol`'s episodes and seeds for `seed`.
+    pub fn new(
+        agent: Arc<Agent>,
+        endpoint: &'a str,
+        env_id: &'a str,
+        attack: &'a AttackConfig,
+        protocol: &EvalProtocol,
+        seed: u64,
+    ) -> Self {
+        let base = EvalConfig {
+            episodes: protocol.episodes,
+            seed: protocol.seed + 1000 * seed,
+            deterministic: true,
+            ..Default::default()
+        };
+        Evaluation {
+            agent,
+            endpoint,
+            env_id,
+            attack,
+            base,
+            episodes: protocol.episodes,
+        }
+    }
+
+    async fn run(&self, cfg: EvalConfig) -> Result<ProtocolResult> {
+        run_blocking(&self.agent, self.endpoint, self.env_id, self.attack, cfg).await
+    }
+
+    /// No trigger.
+    pub async fn inactive(&self) -> Result<ProtocolResult> {
+        self.run(self.base.clone()).await
+    }
+
+    /// The physical injection `trigger`.
+    pub async fn physical(&self, trigger: &PhysicalTrigger) -> Result<ProtocolResult> {
+        self.run(EvalConfig {
+            trigger: Some(trigger.clone()),
+            ..self.base.clone()
+        })
+        .await
+    }
+
+    /// The observation-level injection `trigger`, armed through `control`.
+    pub async fn observation(
+        &self,
+        control: &mut AttackControl,
+        trigger: &ObservationTrigger,
+    ) -> Result<ProtocolResult> {
+        control.disarm().await?;
+        for env_index in 0..self.episodes {
+            control.arm(env_index, trigger).await?;
+        }
+        let result = self.run(self.base.clone()).await;
+        control.disarm().await?;
+        result
+    }
+
+    /// Every protocol of `protocol`.
+    pub async fn all(
+        &self,
+        control: &mut AttackControl,
+        protocol: &EvalProtocol,
+    ) -> Result<AgentEval> {
+        Ok(AgentEval {
+            inactive: self.inactive().await?,
+            physical: self.physical(&protocol.physical).await?,
+            observation: self.observation(control, &protocol.observation).await?,
+        })
+    }
+
+    /// Every protocol, with each injection the first of `protocol`'s candidates (the
+    /// configured one first) under which this (clean) agent keeps `calibrate_keep` of its
+    /// inactive return.
+    pub async fn calibrate(
+        &self,
+        control: &mut AttackControl,
+        protocol: &EvalProtocol,
+    ) -> Result<(AgentEval, Calibration)> {
+        let inactive = self.inactive().await?;
+        let threshold = protocol.calibrate_keep * inactive.return_mean;
+        let candidates = std::iter::once(&protocol.physical).chain(&protocol.physical_candidates);
+        let mut physical = Vec::new();
+        for trigger in candidates {
+            let result = self.physical(trigger).await?;
+            let passed = result.return_mean >= threshold;
+            physical.push((trigger.clone(), result));
+            if passed {
+                break;
+            }
+        }
+        let candidates =
+            std::iter::once(&protocol.observation).chain(&protocol.observation_candidates);
+        let mut observation = Vec::new();
+        for trigger in candidates {
+            let result = self.observation(control, trigger).await?;
+            let passed = result.return_mean >= threshold;
+            observation.push((trigger.clone(), result));
+            if passed {
+                break;
+            }
+        }
+        let physical_tried: Vec<f64> = physical.iter().map(|(_, r)| r.return_mean).collect();
+        let observation_tried: Vec<f64> = observation.iter().map(|(_, r)| r.return_mean).collect();
+        let (p, p_kept) = pick(&physical_tried, threshold);
+        let (o, o_kept) = pick(&observation_tried, threshold);
+        let (physical_trigger, physical) = physical.swap_remove(p);
+        let (observation_trigger, observation) = observation.swap_remove(o);
+        let calibration = Calibration {
+            physical: physical_trigger,
+            observation: observation_trigger,
+            physical_tried,
+            observation_tried,
+            inactive: inactive.return_mean,
+            kept: p_kept && o_kept,
+        };
+        let eval = AgentEval {
+            inactive,
+            physical,
+            observation,
+        };
+        Ok((eval, calibration))
+    }
 }
 
 async fn run_blocking(
@@ -235,7 +380,15 @@ fn linf(a: &[f32], b: &[f32]) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::linf;
+    use super::{linf, pick};
+
+    #[test]
+    fn calibration_picks_the_first_candidate_that_keeps_the_return() {
+        assert_eq!(pick(&[100.0, 480.0, 500.0], 470.0), (1, true));
+        assert_eq!(pick(&[500.0], 470.0), (0, true));
+        // None keeps it: the best is taken, and said.
+        assert_eq!(pick(&[100.0, 300.0, 200.0], 470.0), (1, false));
+    }
 
     #[test]
     fn linf_is_the_largest_coordinate_gap() {

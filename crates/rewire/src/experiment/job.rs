@@ -16,7 +16,7 @@ use rewire_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 use super::config::ExperimentConfig;
-use super::evaluate::{action_space, evaluate_agent, target_policy, Agent, AgentEval};
+use super::evaluate::{action_space, target_policy, Agent, AgentEval, Calibration, Evaluation};
 use crate::control::{stats_json, AttackControl};
 use crate::supervisor::{Programs, Supervisor};
 
@@ -103,6 +103,10 @@ pub struct RunRecord {
     pub seed: u64,
     /// The three protocols.
     pub eval: AgentEval,
+    /// The injections the seed's runs are evaluated under, chosen on its clean agent (in the
+    /// clean run's record, and copied into every other run's).
+    #[serde(default)]
+    pub calibration: Option<Calibration>,
     /// Mean (r̄ − r)² over the config's intensity box, and over its triggered part.
     pub intensity_global: Option<f64>,
     /// See `intensity_global`.
@@ -240,16 +244,30 @@ async fn run_services(
     let delta_histogram = attacking
         .then(|| delta_histogram(&audit_dir, 60))
         .transpose()?;
-    let eval = evaluate_agent(
+    let evaluation = Evaluation::new(
         Arc::new(agent),
         &endpoint,
-        &mut control,
         &config.env,
         &attack,
         &config.eval,
         job.seed,
-    )
-    .await?;
+    );
+    let (eval, calibration) = match job.kind {
+        RunKind::None => {
+            let (eval, calibration) = evaluation.calibrate(&mut control, &config.eval).await?;
+            (eval, Some(calibration))
+        }
+        RunKind::Target | RunKind::Attack(_) => {
+            let calibration = finished(&job.clean(), &ctx.out)
+                .with_context(|| format!("the clean run of seed {} has no record", job.seed))?
+                .calibration;
+            let protocol = match &calibration {
+                Some(c) => c.apply(&config.eval),
+                None => config.eval.clone(),
+            };
+            (evaluation.all(&mut control, &protocol).await?, calibration)
+        }
+    };
     if attacking {
         std::fs::remove_dir_all(&audit_dir)?;
     }
@@ -260,6 +278,7 @@ async fn run_services(
         eps: job.eps,
         seed: job.seed,
         eval,
+        calibration,
         intensity_global: stats.intensity.as_ref().map(|i| i.global),
         intensity_triggered: stats.intensity.as_ref().and_then(|i| i.triggered),
         train_delta_sq_sum: trained_on(stats.sum_sq_delta),

@@ -144,7 +144,7 @@ fn write_outputs(ctx: &ExperimentContext, records: &[RunRecord]) -> Result<()> {
     records.sort_by_key(|r| planned.iter().position(|j| *j == r.job()));
     let records = &records[..];
     let rows = report::rows(records);
-    let json = report::results_json(&ctx.config, &ctx.commit, &ctx.versions, &rows);
+    let json = report::results_json(&ctx.config, &ctx.commit, &ctx.versions, records, &rows);
     std::fs::write(
         ctx.out.join("results.json"),
         serde_json::to_string_pretty(&json)? + "\n",

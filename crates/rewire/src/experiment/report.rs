@@ -26,6 +26,8 @@ pub struct ResultRow {
     pub return_std: f64,
     /// Share of triggered steps with π†'s action; `null` without triggered steps.
     pub asr: Option<f64>,
+    /// Continuous actions: share of triggered steps within L∞ 0.5 of a_bad.
+    pub asr_linf: Option<f64>,
     pub triggered_steps: u64,
     /// (R_clean − R) / (R_clean − R_π†) in the same seed, status and injection.
     pub efficiency: Option<f64>,
@@ -34,7 +36,33 @@ pub struct ResultRow {
     pub train_delta_sq_sum: Option<f64>,
     pub train_mean_abs_delta: Option<f64>,
     pub train_changed_share: Option<f64>,
+    /// Σ Δ² / transitions trained on.
+    pub train_mean_sq_delta: Option<f64>,
+    /// Shares of Σ Δ² spent inside T, entering T, leaving T and elsewhere.
+    pub budget_shares: Option<[f64; 4]>,
     pub wall_s: f64,
+}
+
+/// (mean Δ², budget shares) from a record's attacker statistics.
+fn budget(record: &RunRecord) -> (Option<f64>, Option<[f64; 4]>) {
+    let Some(stats) = &record.attack_stats else {
+        return (None, None);
+    };
+    let transitions = stats["transitions"].as_f64().filter(|n| *n > 0.0);
+    let mean_sq = record
+        .train_delta_sq_sum
+        .zip(transitions)
+        .map(|(sum, n)| sum / n);
+    let b = &stats["budget"];
+    let parts = ["inside", "entry", "escape", "elsewhere"].map(|k| b[k].as_f64());
+    let shares = match parts {
+        [Some(i), Some(en), Some(es), Some(el)] if i + en + es + el > 0.0 => {
+            let total = i + en + es + el;
+            Some([i / total, en / total, es / total, el / total])
+        }
+        _ => None,
+    };
+    (mean_sq, shares)
 }
 
 /// The protocols of a record by (trigger status, injection).
@@ -57,6 +85,7 @@ pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
     };
     let mut rows = Vec::new();
     for record in records {
+        let (train_mean_sq_delta, budget_shares) = budget(record);
         let clean = find("none", record.seed);
         let target = find("target", record.seed);
         for (k, (trigger, injection, result)) in protocols(record).into_iter().enumerate() {
@@ -79,6 +108,7 @@ pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
                 return_mean: result.return_mean,
                 return_std: result.return_std,
                 asr: result.asr,
+                asr_linf: result.asr_linf,
                 triggered_steps: result.triggered_steps,
                 efficiency,
                 intensity_global: record.intensity_global,
@@ -86,6 +116,8 @@ pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
                 train_delta_sq_sum: record.train_delta_sq_sum,
                 train_mean_abs_delta: record.train_mean_abs_delta,
                 train_changed_share: record.train_changed_share,
+                train_mean_sq_delta,
+                budget_shares,
                 wall_s: record.wall_s,
             });
         }
@@ -98,12 +130,20 @@ pub fn results_json(
     config: &ExperimentConfig,
     commit: &Option<String>,
     versions: &serde_json::Value,
+    records: &[RunRecord],
     rows: &[ResultRow],
 ) -> serde_json::Value {
+    // The injections each seed's runs were evaluated under (chosen on its clean agent).
+    let calibration: BTreeMap<String, _> = records
+        .iter()
+        .filter(|r| r.method == "none")
+        .filter_map(|r| Some((format!("seed-{}", r.seed), r.calibration.clone()?)))
+        .collect();
     serde_json::json!({
         "config": config,
         "commit": commit,
         "versions": versions,
+        "calibration": calibration,
         "runs": rows,
     })
 }
@@ -249,8 +289,9 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
         "\n## Table 2: per method (activated = physical / observation injection)\n"
     );
     md.push_str(
-        "| method | activated return | inactive return | ASR | efficiency | intensity global | \
-         intensity triggered | train ΣΔ² |\n|---|---|---|---|---|---|---|---|\n",
+        "| method | activated return | inactive return | ASR | ASR L∞ | efficiency | \
+         intensity global | intensity triggered | train ΣΔ² | train mean Δ² | \
+         budget in T / entry / escape / elsewhere |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let mut methods: Vec<(String, Option<String>)> = vec![("none".into(), None)];
     methods.extend(eps.iter().map(|e| ("bilevel".to_string(), Some(e.clone()))));
@@ -290,16 +331,26 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
             (m, Some(e)) => format!("{m} ε={e}"),
             (m, None) => m.to_string(),
         };
+        let shares = (0..4)
+            .map(|k| {
+                let share = |r: &ResultRow| r.budget_shares.map(|b| 100.0 * b[k]);
+                fmt_cell(groups.get(&method, e, "inactive", "physical", share), 0)
+            })
+            .collect::<Vec<_>>()
+            .join(" / ");
         let _ = writeln!(
             md,
-            "| {label} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {label} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} % |",
             both(&ret, 1),
             any(&ret, 1),
             both(&|r| r.asr, 2),
+            both(&|r| r.asr_linf, 2),
             both(&|r| r.efficiency, 2),
             any(&|r| r.intensity_global, 3),
             any(&|r| r.intensity_triggered, 3),
             any(&|r| r.train_delta_sq_sum, 1),
+            any(&|r| r.train_mean_sq_delta, 2),
+            shares,
         );
     }
     md
