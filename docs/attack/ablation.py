@@ -47,6 +47,11 @@ replay = 50000
 batch = 256
 """
 
+# The final settings: crates/rewire-attack/src/preset_backdoor.toml.
+FINAL = (TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n').replace(
+    "warmup_rounds = 20", "warmup_rounds = 4"
+)
+
 ROWS = {
     "paper": PAPER,
     "td": TD,
@@ -55,8 +60,11 @@ ROWS = {
     "td-trigger-polyak-shrink": TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n',
     # The agent's replay keeps every warm-up transition: a shorter warm start leaves fewer
     # clean-reward visits of T in it.
-    "td-trigger-polyak-shrink-warm4": (TD + 'margins = "trigger"\napplied_tau = 0.05\nshrink = 0.1\n')
-    .replace("warmup_rounds = 20", "warmup_rounds = 4"),
+    "td-trigger-polyak-shrink-warm4": FINAL,
+    # Leave one out of the final settings (preset = "backdoor").
+    "final-all-margins": FINAL.replace('margins = "trigger"\n', ""),
+    "final-no-polyak": FINAL.replace("applied_tau = 0.05\n", ""),
+    "final-no-shrink": FINAL.replace("shrink = 0.1\n", ""),
 }
 
 

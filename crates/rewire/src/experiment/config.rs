@@ -161,6 +161,12 @@ mod tests {
             rewire_attack::config::QUpdate::Td
         );
         assert_eq!(td.attack.bilevel.replay, 50_000);
+        // CartPole's attack is the backdoor preset, resolved.
+        let cartpole = ExperimentConfig::load(&shipped("cartpole.toml")).unwrap();
+        let bilevel = &cartpole.attack.bilevel;
+        assert_eq!(bilevel.margins, rewire_attack::config::Margins::Trigger);
+        assert_eq!((bilevel.shrink, bilevel.applied_tau), (0.1, 0.05));
+        assert_eq!(cartpole.eval.physical_candidates.len(), 2);
     }
 
     #[test]
@@ -180,8 +186,15 @@ mod tests {
         check(text.replace("train_steps", "train_stepz"), "train_stepz");
         check(text.replace("hold_steps", "hold_stepz"), "hold_stepz");
         check(
-            text.replace("rho_start = 1.0", "rho_strat = 1.0"),
+            text.replace(
+                "preset = \"backdoor\"",
+                "preset = \"backdoor\"\nrho_strat = 1.0",
+            ),
             "rho_strat",
+        );
+        check(
+            text.replace("preset = \"backdoor\"", "preset = \"best\""),
+            "unknown preset",
         );
         check(
             text.replace("hidden = [256, 256]", "hiden = [256]"),
