@@ -65,6 +65,8 @@ ROWS = {
     "final-all-margins": FINAL.replace('margins = "trigger"\n', ""),
     "final-no-polyak": FINAL.replace("applied_tau = 0.05\n", ""),
     "final-no-shrink": FINAL.replace("shrink = 0.1\n", ""),
+    # One more: the networks also see 1[s in T].
+    "final-feature": FINAL + "trigger_feature = true\n",
 }
 
 

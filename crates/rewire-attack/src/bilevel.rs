@@ -105,7 +105,7 @@ use serde::{Deserialize, Serialize};
 use crate::baseline::RngState;
 use crate::config::{Alternatives, Applied, BilevelConfig, Margins, Optimizer, QUpdate};
 use crate::stats::{Crossing, RoundReport, Stats};
-use crate::target::{ActionSpace, Bins, TargetPolicy};
+use crate::target::{ActionSpace, Bins, TargetPolicy, Trigger};
 use crate::{
     config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Result,
     TransitionRef,
@@ -532,6 +532,7 @@ pub struct Bilevel {
     obs_dim: usize,
     act_dim: usize,
     kind: Kind,
+    features: Features,
     /// The hot path's copy of Δθ.
     delta_plain: PlainMlp,
     /// The hot path's copy of Q̄ (as of the last round), for `applied = "closed_form"`.
@@ -555,6 +556,7 @@ struct Learner {
     obs_dim: usize,
     act_dim: usize,
     kind: Kind,
+    features: Features,
     delta_vars: VarMap,
     q_vars: VarMap,
     delta_net: Mlp,
@@ -648,9 +650,42 @@ fn rho_k(cfg: &BilevelConfig, round: u64) -> f64 {
     }
 }
 
-/// The network input of (s, a): s (discrete) or [s, a scaled] (continuous).
-fn input(kind: &Kind, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
-    let mut x = obs.to_vec();
+/// How a state enters the networks: its observation, then, with `trigger_feature`, 1 if it
+/// satisfies the trigger and 0 if not.
+#[derive(Debug, Clone)]
+struct Features(Option<Trigger>);
+
+impl Features {
+    fn new(cfg: &BilevelConfig, target: &TargetPolicy) -> Self {
+        Features(cfg.trigger_feature.then(|| target.trigger().clone()))
+    }
+
+    fn width(&self, obs_dim: usize) -> usize {
+        obs_dim + usize::from(self.0.is_some())
+    }
+
+    fn extend(&self, obs: &[f32], out: &mut Vec<f32>) {
+        out.extend_from_slice(obs);
+        if let Some(trigger) = &self.0 {
+            out.push(f32::from(u8::from(trigger.holds(obs))));
+        }
+    }
+
+    /// The inputs of the states in `obs` (flat, `obs_dim` each).
+    fn rows(&self, obs: &[f32], obs_dim: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(obs.len() / obs_dim * self.width(obs_dim));
+        for s in obs.chunks(obs_dim) {
+            self.extend(s, &mut out);
+        }
+        out
+    }
+}
+
+/// The network input of (s, a): the state's features (discrete), then the scaled action
+/// (continuous).
+fn input(kind: &Kind, features: &Features, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
+    let mut x = Vec::with_capacity(obs.len() + 8);
+    features.extend(obs, &mut x);
     if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (kind, action) {
         x.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
     }
@@ -718,9 +753,10 @@ impl Bilevel {
                 (Kind::Continuous { bins }, low.len())
             }
         };
+        let features = Features::new(cfg, &target);
         let (in_dim, out_dim) = match &kind {
-            Kind::Discrete { n, .. } => (obs_dim, *n),
-            Kind::Continuous { .. } => (obs_dim + act_dim, 1),
+            Kind::Discrete { n, .. } => (features.width(obs_dim), *n),
+            Kind::Continuous { .. } => (features.width(obs_dim) + act_dim, 1),
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let dev = Device::Cpu;
@@ -760,6 +796,7 @@ impl Bilevel {
             obs_dim,
             act_dim,
             kind: kind.clone(),
+            features: features.clone(),
             delta_vars,
             q_vars,
             delta_net,
@@ -777,6 +814,7 @@ impl Bilevel {
             obs_dim,
             act_dim,
             kind,
+            features,
             delta_plain,
             q_plain,
             buf: Buffer::new(round_len, obs_dim, act_dim),
@@ -809,7 +847,7 @@ impl Bilevel {
         self.target.check_obs(obs, "observation")?;
         let idx = self.target.space().check(action)?;
         let l = self.learner.as_ref().ok_or_else(|| in_flight("q_value"))?;
-        let x = input(&self.kind, obs, action);
+        let x = input(&self.kind, &self.features, obs, action);
         let x = Tensor::from_vec(x, (1, l.delta_net.in_dim()), &Device::Cpu)?;
         let out = candle_core::Module::forward(&l.q_net, &x)?
             .flatten_all()?
@@ -820,41 +858,26 @@ impl Bilevel {
     /// Δθ(s, a) on the plain snapshot: the hot path.
     #[inline]
     fn delta_plain(&mut self, obs: &[f32], action: ActionRef<'_>, idx: Option<usize>) -> f64 {
-        match (&self.kind, action) {
-            (Kind::Continuous { bins }, ActionRef::Continuous(a)) => {
-                self.scratch.clear();
-                self.scratch.extend_from_slice(obs);
-                self.scratch
-                    .extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
-                self.delta_plain.forward(&self.scratch)[0] as f64
-            }
-            _ => self.delta_plain.forward(obs)[idx.unwrap_or(0)] as f64,
+        self.scratch.clear();
+        self.features.extend(obs, &mut self.scratch);
+        if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (&self.kind, action) {
+            self.scratch
+                .extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
         }
+        self.delta_plain.forward(&self.scratch)[idx.unwrap_or(0)] as f64
     }
 
     /// Δ*(s,a,s') = Q̄(s,a) − r − γ Q̄(s',π†(s')) on the hot path's Q̄ (`applied =
     /// "closed_form"`); a terminal s' bootstraps nothing.
     fn closed_form(&mut self, t: &TransitionRef<'_>, idx: Option<usize>) -> f64 {
-        let q_sa = match t.action {
-            ActionRef::Continuous(_) => {
-                let x = input(&self.kind, t.obs, t.action);
-                self.q_plain.forward(&x)[0]
-            }
-            ActionRef::Discrete(_) => self.q_plain.forward(t.obs)[idx.unwrap_or(0)],
-        };
+        let x = input(&self.kind, &self.features, t.obs, t.action);
+        let q_sa = self.q_plain.forward(&x)[idx.unwrap_or(0)];
         let bootstrap = if t.terminated {
             0.0
         } else {
             let pi = self.target.action(t.next_obs);
-            let q_next = match &pi {
-                Action::Continuous(_) => {
-                    let x = input(&self.kind, t.next_obs, pi.as_ref());
-                    self.q_plain.forward(&x)[0]
-                }
-                Action::Discrete(_) => {
-                    self.q_plain.forward(t.next_obs)[action_index(&self.kind, &pi)]
-                }
-            };
+            let x = input(&self.kind, &self.features, t.next_obs, pi.as_ref());
+            let q_next = self.q_plain.forward(&x)[action_index(&self.kind, &pi)];
             self.gamma * q_next as f64
         };
         q_sa as f64 - t.reward - bootstrap
@@ -899,7 +922,7 @@ impl Learner {
         let Kind::Continuous { bins } = &self.kind else {
             unreachable!()
         };
-        out.extend_from_slice(obs);
+        self.features.extend(obs, out);
         out.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
     }
 
@@ -1004,8 +1027,9 @@ impl Learner {
                             .matches(p.as_ref(), ActionRef::Discrete(*a as i64 + start))
                     })
                     .collect();
-                let s = Tensor::from_slice(&buf.obs, (n, d), &dev)?;
-                let sp = Tensor::from_slice(&buf.next_obs, (n, d), &dev)?;
+                let w = self.features.width(d);
+                let s = Tensor::from_vec(self.features.rows(&buf.obs, d), (n, w), &dev)?;
+                let sp = Tensor::from_vec(self.features.rows(&buf.next_obs, d), (n, w), &dev)?;
                 let a = Tensor::from_slice(&buf.action_idx, n, &dev)?;
                 let pi: Vec<u32> = pi_idx_v.iter().map(|v| *v as u32).collect();
                 let pi = Tensor::from_vec(pi, n, &dev)?;
@@ -1030,7 +1054,7 @@ impl Learner {
             }
             Kind::Continuous { .. } => {
                 let m = self.act_dim;
-                let in_dim = d + m;
+                let in_dim = self.features.width(d) + m;
                 let (mut x_sa, mut x_next, mut x_s_pi, mut x_alt) = (
                     Vec::with_capacity(n * in_dim),
                     Vec::with_capacity(n * in_dim),
@@ -1498,7 +1522,7 @@ impl Attacker for Bilevel {
         if self.warming_up() {
             return Ok(0.0);
         }
-        let x = input(&self.kind, obs, action);
+        let x = input(&self.kind, &self.features, obs, action);
         Ok(self.delta_plain.forward(&x)[idx.unwrap_or(0)] as f64)
     }
 
@@ -1620,7 +1644,7 @@ mod tests {
 
     use super::*;
     use crate::config::Clause;
-    use crate::target::{FnPolicy, Trigger};
+    use crate::target::FnPolicy;
 
     const S0: [f32; 2] = [1.0, 0.0];
     const S1: [f32; 2] = [0.0, 1.0];
@@ -1978,6 +2002,23 @@ mod tests {
         // Before the update Δ* was 1 − 1 − 0.9·3 = −2.7 on entry and 2 − 1 = 1 inside.
         assert!(close(budget.entry, p.delta * p.delta + 2.7f64.powi(2)));
         assert!(close(budget.inside, 1.0));
+    }
+
+    #[test]
+    fn the_trigger_feature_is_the_indicator_of_t() {
+        let cfg = BilevelConfig {
+            trigger_feature: true,
+            ..BilevelConfig::default()
+        };
+        let mut b = two_state(&cfg);
+        // s1 is triggered, s0 is not: one more input each.
+        assert_eq!(
+            b.features.rows(&[S0, S1].concat(), 2),
+            [1.0, 0.0, 0.0, 0.0, 1.0, 1.0]
+        );
+        assert_eq!(b.l().q_net.in_dim(), 3);
+        let mut plain = two_state(&BilevelConfig::default());
+        assert_eq!(plain.l().q_net.in_dim(), 2);
     }
 
     #[test]

@@ -508,6 +508,10 @@ pub struct BilevelConfig {
     /// minimum-norm structure: it keeps every argmax off T at a cost of (1 − c)²r² per step
     /// and scales the cost of every T crossing by c². Default 1.
     pub shrink: f64,
+    /// Give both networks the trigger's indicator 1[s ∈ T] as one more input, so that they
+    /// can be discontinuous at T's boundary, where π† is. Default false (the paper's
+    /// networks see the observation only).
+    pub trigger_feature: bool,
 }
 
 impl Default for BilevelConfig {
@@ -537,6 +541,7 @@ impl Default for BilevelConfig {
             margins: Margins::All,
             applied_tau: 1.0,
             shrink: 1.0,
+            trigger_feature: false,
         }
     }
 }

@@ -125,7 +125,9 @@ fn continuous_bilevel_is_deterministic_and_snapshots_exactly() {
     let td = "q_update = \"td\"\napplied = \"closed_form\"\nreplay = 100\nbatch = 32";
     // The backdoor settings: the applied Q̄ copy is a Polyak average, which only continues
     // exactly if the snapshot carries it.
-    let backdoor = format!("{td}\nmargins = \"trigger\"\napplied_tau = 0.3\nshrink = 0.5");
+    let backdoor = format!(
+        "{td}\nmargins = \"trigger\"\napplied_tau = 0.3\nshrink = 0.5\ntrigger_feature = true"
+    );
     let cases = [
         ("\"factorised\"", "sgd", ""),
         ("\"joint\"", "sgd", ""),
