@@ -13,7 +13,7 @@ export RAYON_NUM_THREADS ?= 1
 .PHONY: demo test venv build cargo-test pytest integration lint bench clean
 
 demo: venv build
-	target/release/rewire run configs/cartpole.toml --seeds 1 --eps 0.5,4 --out runs/demo
+	target/release/rewire run configs/cartpole.toml --seeds 1 --eps 0.5,4 --methods bilevel --out runs/demo
 
 test: venv build lint cargo-test pytest integration
 
