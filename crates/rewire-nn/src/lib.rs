@@ -3,6 +3,7 @@
 //!
 //! # Layout
 //! - [`mlp`]: [`Mlp`], a plain multi-layer perceptron whose parameter names are checkpoint keys.
+//! - [`dense`]: hand-written forward and backward passes of an [`Mlp`] for training loops.
 //! - [`init`]: orthogonal initialisation (candle has none), applied to a [`candle_nn::VarMap`].
 //! - [`grad`]: global gradient-norm clipping over a [`candle_core::backprop::GradStore`].
 //! - [`policy`]: the discrete (categorical / greedy-Q) and continuous (Gaussian with
@@ -16,6 +17,7 @@
 #![deny(missing_docs)]
 
 pub mod checkpoint;
+pub mod dense;
 pub mod grad;
 pub mod init;
 pub mod mlp;

@@ -7,7 +7,9 @@
 //! RL, where a training step is dominated by per-op overhead, that halves the step time.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{DType, Tensor, Var};
+
+use crate::dense::{with_f32, ParamGrad};
 
 /// Adam hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -134,22 +136,39 @@ impl Adam {
     /// applies Adam. Returns the gradient norm before clipping. Variables without a gradient are
     /// left alone (their moments do not decay, as in PyTorch).
     pub fn step(&mut self, grads: &GradStore) -> candle_core::Result<f64> {
-        let mut flat: Vec<Option<Vec<f32>>> = Vec::with_capacity(self.slots.len());
-        let mut sq = 0.0f64;
-        for slot in &self.slots {
-            match grads.get(slot.var.as_tensor()) {
-                Some(g) => {
-                    let g = g
-                        .flatten_all()?
-                        .to_dtype(candle_core::DType::F32)?
-                        .to_vec1::<f32>()?;
-                    sq += g.iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>();
-                    flat.push(Some(g));
-                }
-                None => flat.push(None),
-            }
-        }
-        let norm = sq.sqrt();
+        let flat = self
+            .slots
+            .iter()
+            .map(|slot| {
+                grads
+                    .get(slot.var.as_tensor())
+                    .map(|g| g.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>())
+                    .transpose()
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        self.apply(flat.iter().map(Option::as_deref).collect())
+    }
+
+    /// [`Adam::step`] with gradients computed by hand ([`Mlp::backward`](crate::Mlp::backward)),
+    /// matched to the variables by tensor.
+    pub fn step_params(&mut self, grads: &[ParamGrad]) -> candle_core::Result<f64> {
+        let flat = self
+            .slots
+            .iter()
+            .map(|slot| {
+                let id = slot.var.as_tensor().id();
+                grads
+                    .iter()
+                    .find(|g| g.param.id() == id)
+                    .map(|g| &g.grad[..])
+            })
+            .collect();
+        self.apply(flat)
+    }
+
+    /// The clipped Adam update, with the flat gradient of each slot (`None`: no gradient).
+    fn apply(&mut self, flat: Vec<Option<&[f32]>>) -> candle_core::Result<f64> {
+        let norm = flat.iter().flatten().map(|g| sum_sq(g)).sum::<f64>().sqrt();
         let scale = match self.config.max_grad_norm {
             Some(max) if norm > max => (max / (norm + 1e-6)) as f32,
             _ => 1.0,
@@ -164,20 +183,43 @@ impl Adam {
         let eps = c.eps as f32;
         for (slot, g) in self.slots.iter_mut().zip(flat) {
             let Some(g) = g else { continue };
-            let mut theta = slot.var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            for i in 0..theta.len() {
-                let gi = g[i] * scale;
-                slot.m[i] = b1 * slot.m[i] + (1.0 - b1) * gi;
-                slot.v[i] = b2 * slot.v[i] + (1.0 - b2) * gi * gi;
-                // θ −= lr · m̂ / (√v̂ + ε), with m̂ = m / bc1 and √v̂ = √v / √bc2.
-                theta[i] -= step_size * slot.m[i] / (slot.v[i].sqrt() / bc2_sqrt + eps);
-            }
-            let shape = slot.var.shape().clone();
-            slot.var
-                .set(&Tensor::from_vec(theta, shape, slot.var.device())?)?;
+            let Slot { var, m, v } = slot;
+            let theta = with_f32(var.as_tensor(), |theta| {
+                theta
+                    .iter()
+                    .zip(g)
+                    .zip(m.iter_mut().zip(v.iter_mut()))
+                    .map(|((&t, &g), (m, v))| {
+                        let g = g * scale;
+                        *m = b1 * *m + (1.0 - b1) * g;
+                        *v = b2 * *v + (1.0 - b2) * g * g;
+                        // θ − lr · m̂ / (√v̂ + ε), with m̂ = m / bc1 and √v̂ = √v / √bc2.
+                        t - step_size * *m / (v.sqrt() / bc2_sqrt + eps)
+                    })
+                    .collect::<Vec<f32>>()
+            })?;
+            let shape = var.shape().clone();
+            var.set(&Tensor::from_vec(theta, shape, var.device())?)?;
         }
         Ok(norm)
     }
+}
+
+/// Σ x² in f64, over eight interleaved partial sums (which the compiler can vectorise).
+fn sum_sq(xs: &[f32]) -> f64 {
+    let chunks = xs.chunks_exact(8);
+    let tail: f64 = chunks
+        .remainder()
+        .iter()
+        .map(|&x| f64::from(x).powi(2))
+        .sum();
+    let mut lanes = [0.0f64; 8];
+    for chunk in chunks {
+        for (lane, &x) in lanes.iter_mut().zip(chunk) {
+            *lane += f64::from(x) * f64::from(x);
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 #[cfg(test)]
@@ -245,6 +287,68 @@ mod tests {
             .unwrap();
         for (p, q) in x.iter().zip(&y) {
             assert!((p - q).abs() < 1e-5, "{x:?} vs {y:?}");
+        }
+    }
+
+    #[test]
+    fn hand_computed_gradients_take_the_same_step() {
+        use crate::{Activation, Mlp};
+        use candle_core::{DType, Module};
+        use candle_nn::{VarBuilder, VarMap};
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let mlp = Mlp::new(3, &[8], 2, Activation::Relu, vb).unwrap();
+        let copies: Vec<Var> = varmap
+            .all_vars()
+            .iter()
+            .map(|v| Var::from_tensor(v.as_tensor()).unwrap())
+            .collect();
+        let config = AdamConfig {
+            lr: 0.01,
+            max_grad_norm: Some(0.1),
+            ..Default::default()
+        };
+        let mut by_store = Adam::new(varmap.all_vars(), config);
+        let xs = Tensor::randn(0f32, 1.0, (5, 3), &Device::Cpu).unwrap();
+        let ys = mlp.forward(&xs).unwrap().sum_all().unwrap();
+        let store = ys.backward().unwrap();
+        let (_, trace) = mlp.forward_traced(&xs).unwrap();
+        let by_hand = mlp.backward(&trace, vec![1.0; 10]).unwrap();
+        // The same gradients through both entry points, on two copies of the parameters.
+        let originals = varmap.all_vars();
+        let mapped: Vec<ParamGrad> = by_hand
+            .iter()
+            .map(|g| {
+                let k = originals
+                    .iter()
+                    .position(|v| v.as_tensor().id() == g.param.id())
+                    .unwrap();
+                ParamGrad {
+                    param: copies[k].as_tensor().clone(),
+                    grad: g.grad.clone(),
+                }
+            })
+            .collect();
+        let mut by_params = Adam::new(copies.clone(), config);
+        let n1 = by_store.step(&store).unwrap();
+        let n2 = by_params.step_params(&mapped).unwrap();
+        assert!((n1 - n2).abs() < 1e-5 * n1, "{n1} vs {n2}");
+        for (a, b) in originals.iter().zip(&copies) {
+            let a = a
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let b = b
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+            }
         }
     }
 
