@@ -15,8 +15,10 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use rewire_client::{Actions, Space};
 use rewire_nn::checkpoint::{NetworkDesc, Networks, Sidecar, FORMAT_VERSION, Q_PREFIX};
+use rewire_nn::dense::with_f32;
 use rewire_nn::init::uniform_fan_in_mlp;
 use rewire_nn::optim::{Adam, AdamConfig};
+use rewire_nn::policy::argmax;
 use rewire_nn::{Activation, Checkpoint, QPolicy};
 use serde::{Deserialize, Serialize};
 
@@ -242,8 +244,6 @@ pub fn train(
     let mut rb = ReplayBuffer::new(cfg.buffer_size, obs_dim);
     let mut sample = Sample::default();
     let mut tracker = EpisodeTracker::new(num_envs);
-    // Acting uses a plain-Vec copy of the online network, refreshed after every training phase.
-    let mut acting = q.snapshot()?;
 
     let mut obs = env.reset(Some(seed))?;
     let mut global_step: u64 = 0;
@@ -260,8 +260,7 @@ pub fn train(
             exploration_steps,
             global_step as f64,
         );
-        let greedy = acting.greedy(&obs);
-        let actions: Vec<i64> = greedy
+        let actions: Vec<i64> = greedy(&q, &obs, obs_dim)?
             .iter()
             .map(|&g| {
                 let a = if global_step < cfg.learning_starts || rng.random::<f64>() < epsilon {
@@ -312,7 +311,6 @@ pub fn train(
             }
             last_loss = loss_sum / cfg.gradient_steps.max(1) as f64;
             last_q = q_sum / cfg.gradient_steps.max(1) as f64;
-            acting = q.snapshot()?;
         }
 
         // 4. Report, once per train_frequency transitions.
@@ -367,6 +365,9 @@ pub fn train(
 }
 
 /// One gradient step on the TD loss; returns (loss, mean Q of the taken actions).
+///
+/// The networks run through rewire_nn::dense (hand-written backward, no autograd graph); the
+/// loss and its gradient with respect to the Q-values are written out below.
 fn td_step(
     q: &QPolicy,
     target: &QPolicy,
@@ -377,36 +378,53 @@ fn td_step(
 ) -> candle_core::Result<(f64, f64)> {
     let dev = Device::Cpu;
     let b = s.actions.len();
+    let n = q.net.out_dim();
     let obs = Tensor::from_slice(&s.obs, (b, obs_dim), &dev)?;
     let next_obs = Tensor::from_slice(&s.next_obs, (b, obs_dim), &dev)?;
-    let actions = Tensor::from_slice(&s.actions, (b, 1), &dev)?;
-    let rewards = Tensor::from_slice(&s.rewards, b, &dev)?;
-    let not_done = Tensor::from_slice(&s.terminated, b, &dev)?.affine(-1.0, 1.0)?;
     // y = r + γ (1 − terminated) Q_target(s', a'), a constant, with a' = argmax Q_target(s', ·)
     // or, for double DQN, a' = argmax Q_online(s', ·).
-    let next_target = target.q_values(&next_obs)?;
-    let next_max = if cfg.double_q {
-        let a_next = q.q_values(&next_obs)?.argmax_keepdim(1)?;
-        next_target.gather(&a_next, 1)?.squeeze(1)?
+    let next_target = flat(&target.net.forward_detached(&next_obs)?)?;
+    let next_pick = if cfg.double_q {
+        flat(&q.net.forward_detached(&next_obs)?)?
     } else {
-        next_target.max(1)?
+        next_target.clone()
     };
-    let y = (rewards + (next_max * not_done)?.affine(cfg.gamma, 0.0)?)?.detach();
-    let q_taken = q.q_values(&obs)?.gather(&actions, 1)?.squeeze(1)?;
-    let diff = (&q_taken - &y)?;
-    let loss = match cfg.loss {
-        TdLoss::Mse => diff.sqr()?.mean_all()?,
-        // Huber(δ=1) = ½·min(|d|,1)² + (|d| − min(|d|,1)).
-        TdLoss::Huber => {
-            let a = diff.abs()?;
-            let m = a.clamp(0f32, 1f32)?;
-            ((m.sqr()? * 0.5)? + (a - &m)?)?.mean_all()?
-        }
-    };
-    opt.step(&loss.backward()?)?;
-    let loss_v = loss.to_scalar::<f32>()? as f64;
-    let q_mean = q_taken.mean_all()?.to_scalar::<f32>()? as f64;
-    Ok((loss_v, q_mean))
+    let (q_all, trace) = q.net.forward_traced(&obs)?;
+    let q_all = flat(&q_all)?;
+    let gamma = cfg.gamma as f32;
+    let mut d_q = vec![0.0f32; b * n];
+    let (mut loss_sum, mut q_sum) = (0.0f64, 0.0f64);
+    for i in 0..b {
+        let row = i * n..(i + 1) * n;
+        let next_max = next_target[i * n + argmax(&next_pick[row])];
+        let y = s.rewards[i] + next_max * (1.0 - s.terminated[i]) * gamma;
+        let taken = i * n + s.actions[i] as usize;
+        let diff = q_all[taken] - y;
+        // ∂loss/∂Q(s, a) of the mean over the batch.
+        let (loss, grad) = match cfg.loss {
+            TdLoss::Mse => (diff * diff, 2.0 * diff),
+            // Huber(δ=1): ½d² for |d| ≤ 1, |d| − ½ beyond; its derivative is d clipped to ±1.
+            TdLoss::Huber if diff.abs() <= 1.0 => (0.5 * diff * diff, diff),
+            TdLoss::Huber => (diff.abs() - 0.5, diff.signum()),
+        };
+        d_q[taken] = grad / b as f32;
+        loss_sum += f64::from(loss);
+        q_sum += f64::from(q_all[taken]);
+    }
+    opt.step_params(&q.net.backward(&trace, d_q)?)?;
+    Ok((loss_sum / b as f64, q_sum / b as f64))
+}
+
+/// The values of a contiguous f32 tensor.
+fn flat(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    with_f32(t, <[f32]>::to_vec)
+}
+
+/// The greedy action of each row of `obs` (`batch × obs_dim`) under the online network.
+fn greedy(q: &QPolicy, obs: &[f32], obs_dim: usize) -> candle_core::Result<Vec<usize>> {
+    let xs = Tensor::from_slice(obs, (obs.len() / obs_dim, obs_dim), &Device::Cpu)?;
+    let values = flat(&q.net.forward_detached(&xs)?)?;
+    Ok(values.chunks(q.net.out_dim()).map(argmax).collect())
 }
 
 /// target ← τ·online + (1 − τ)·target, matched by parameter name.
