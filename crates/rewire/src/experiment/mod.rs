@@ -6,6 +6,7 @@
 //! time; a finished run leaves `record.json` and is skipped by a rerun.
 
 pub mod config;
+pub mod eta;
 pub mod eval_cmd;
 pub mod evaluate;
 pub mod job;
@@ -193,14 +194,28 @@ async fn schedule(
     workers: usize,
 ) -> Result<Vec<RunRecord>> {
     let jobs_total = jobs.len();
+    let board = Arc::new(Mutex::new(eta::Board::new(
+        jobs.iter().map(Job::method).collect(),
+        workers,
+    )));
     let bar = ProgressBar::new(jobs_total as u64);
+    let shown = board.clone();
     bar.set_style(
         ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} runs, ETA {eta_precise} {msg}",
+            "{elapsed_precise} [{bar:30}] {pos}/{len} runs, ETA {run_eta} {msg}",
         )
         .expect("valid template")
+        .with_key(
+            "run_eta",
+            move |_: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let eta = shown.lock().expect("board lock").eta();
+                let _ = write!(w, "{}", format_eta(eta));
+            },
+        )
         .progress_chars("=> "),
     );
+    // Redraw every second, so that the ETA counts down between runs.
+    bar.enable_steady_tick(std::time::Duration::from_secs(1));
     let mut queue = Queue {
         pending: VecDeque::new(),
         done: Vec::new(),
@@ -209,6 +224,12 @@ async fn schedule(
     for job in jobs {
         match job::finished(&job, &ctx.out) {
             Some(record) => {
+                {
+                    // Not held across the redraw below, which reads the board.
+                    let mut board = board.lock().expect("board lock");
+                    board.skip(job.method());
+                    board.already_finished(job.method(), record.wall_s);
+                }
                 bar.inc(1);
                 queue.done.push(record);
             }
@@ -225,16 +246,26 @@ async fn schedule(
             ),
         );
     }
-    bar.reset_eta();
     let queue = Arc::new(Mutex::new(queue));
     let wake = Arc::new(Notify::new());
     let mut handles = Vec::new();
     for _ in 0..workers {
-        let (ctx, queue, wake, bar) = (ctx.clone(), queue.clone(), wake.clone(), bar.clone());
+        let (ctx, queue, wake, bar, board) = (
+            ctx.clone(),
+            queue.clone(),
+            wake.clone(),
+            bar.clone(),
+            board.clone(),
+        );
         handles.push(tokio::spawn(async move {
-            while let Some(job) = next_job(&queue, &wake, &bar).await {
+            while let Some(job) = next_job(&queue, &wake, &bar, &board).await {
                 bar.set_message(format!("running {}", label(&job)));
+                let started = board.lock().expect("board lock").start(job.method());
                 let result = job::execute(&job, &ctx).await;
+                board
+                    .lock()
+                    .expect("board lock")
+                    .finish(job.method(), started);
                 let mut q = queue.lock().expect("queue lock");
                 match result {
                     Ok(record) => {
@@ -249,7 +280,7 @@ async fn schedule(
                 bar.inc(1);
                 drop(q);
                 if bar.is_hidden() {
-                    let eta = indicatif::HumanDuration(bar.eta());
+                    let eta = format_eta(board.lock().expect("board lock").eta());
                     say(
                         &bar,
                         format!("{}/{} runs, ETA {eta}", bar.position(), jobs_total),
@@ -287,7 +318,12 @@ async fn schedule(
 
 /// The next job whose clean run is done; skips those whose clean run failed. `None` when no
 /// job is left.
-async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Option<Job> {
+async fn next_job(
+    queue: &Mutex<Queue>,
+    wake: &Notify,
+    bar: &ProgressBar,
+    board: &Mutex<eta::Board>,
+) -> Option<Job> {
     loop {
         let notified = wake.notified();
         {
@@ -310,6 +346,7 @@ async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Opt
                             format!("{} skipped: its clean run failed", label(&job)),
                         );
                         q.failed.push((job, "clean run failed".into()));
+                        board.lock().expect("board lock").skip(job.method());
                         bar.inc(1);
                     }
                     CleanState::Pending => i += 1,
@@ -321,6 +358,13 @@ async fn next_job(queue: &Mutex<Queue>, wake: &Notify, bar: &ProgressBar) -> Opt
         }
         notified.await;
     }
+}
+
+/// The ETA as the bar shows it: "?" until a run has finished.
+fn format_eta(eta: Option<f64>) -> String {
+    eta.map_or("?".into(), |s| {
+        indicatif::HumanDuration(std::time::Duration::from_secs_f64(s)).to_string()
+    })
 }
 
 /// A log line above the bar (on stderr when the bar is hidden, e.g. not a terminal).
