@@ -5,6 +5,7 @@
 //! dozen tensor ops per parameter per step, this reads each gradient once, updates the moments
 //! and the parameter in one loop and writes the parameter back once. For the small networks of
 //! RL, where a training step is dominated by per-op overhead, that halves the step time.
+//! Moments that decay into the subnormal range are flushed to zero ([`flush_denormal`]).
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var};
@@ -191,8 +192,8 @@ impl Adam {
                     .zip(m.iter_mut().zip(v.iter_mut()))
                     .map(|((&t, &g), (m, v))| {
                         let g = g * scale;
-                        *m = b1 * *m + (1.0 - b1) * g;
-                        *v = b2 * *v + (1.0 - b2) * g * g;
+                        *m = flush_denormal(b1 * *m + (1.0 - b1) * g);
+                        *v = flush_denormal(b2 * *v + (1.0 - b2) * g * g);
                         // θ − lr · m̂ / (√v̂ + ε), with m̂ = m / bc1 and √v̂ = √v / √bc2.
                         t - step_size * *m / (v.sqrt() / bc2_sqrt + eps)
                     })
@@ -202,6 +203,18 @@ impl Adam {
             var.set(&Tensor::from_vec(theta, shape, var.device())?)?;
         }
         Ok(norm)
+    }
+}
+
+/// `x`, or 0 when it is subnormal. The moments of a parameter whose gradient stays 0 (a dead
+/// ReLU unit) decay geometrically into the subnormal range, where every x86 float operation on
+/// them takes a microcode assist of ~100 cycles: in a 256-256 DQN that made the Adam loop over
+/// half of the training CPU. What is flushed is below 1.2e-38, a step of under 1e-30 to θ.
+fn flush_denormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
     }
 }
 
