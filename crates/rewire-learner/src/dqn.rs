@@ -3,9 +3,11 @@
 //! Replay buffer, a target network synced every `target_update_interval` gradient steps, a
 //! linear ε-greedy schedule, Huber (or MSE) TD loss, Adam with global gradient-norm clipping
 //! (rewire_nn::optim: the same update as candle's AdamW with weight_decay 0, in one pass per
-//! parameter). Defaults follow rl-zoo's tuned CartPole-v1 DQN (train every 256 transitions with
-//! 128 gradient steps, lr 2.3e-3, ε 1 → 0.04 over the first 16 %), with a 64-64 network instead
-//! of zoo's 256-256 (~5× cheaper on a CPU), plus double Q-learning and learning-rate annealing:
+//! parameter). The networks run through rewire_nn::dense, a hand-written forward and backward
+//! pass (candle's autograd cost more than the matrix products; docs/speed.md). Defaults follow
+//! rl-zoo's tuned CartPole-v1 DQN (train every 256 transitions with 128 gradient steps, lr
+//! 2.3e-3, ε 1 → 0.04 over the first 16 %), with a 64-64 network instead of zoo's 256-256 (the
+//! CartPole experiments set 256-256), plus double Q-learning and learning-rate annealing:
 //! without them the final greedy policy was a lottery across seeds (docs/learners.md).
 
 use std::time::Instant;
@@ -442,4 +444,124 @@ fn sync_target(online: &VarMap, target: &VarMap, tau: f64) -> candle_core::Resul
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::backprop::GradStore;
+    use rewire_nn::optim::AdamConfig;
+
+    /// The TD step on candle's autograd (what `td_step` replaced), as the reference.
+    fn autograd_td_step(
+        q: &QPolicy,
+        target: &QPolicy,
+        s: &Sample,
+        cfg: &DqnConfig,
+        obs_dim: usize,
+    ) -> GradStore {
+        let dev = Device::Cpu;
+        let b = s.actions.len();
+        let obs = Tensor::from_slice(&s.obs, (b, obs_dim), &dev).unwrap();
+        let next_obs = Tensor::from_slice(&s.next_obs, (b, obs_dim), &dev).unwrap();
+        let actions = Tensor::from_slice(&s.actions, (b, 1), &dev).unwrap();
+        let rewards = Tensor::from_slice(&s.rewards, b, &dev).unwrap();
+        let not_done = Tensor::from_slice(&s.terminated, b, &dev)
+            .and_then(|t| t.affine(-1.0, 1.0))
+            .unwrap();
+        let next_target = target.q_values(&next_obs).unwrap();
+        let next_max = if cfg.double_q {
+            let a_next = q.q_values(&next_obs).unwrap().argmax_keepdim(1).unwrap();
+            next_target.gather(&a_next, 1).unwrap().squeeze(1).unwrap()
+        } else {
+            next_target.max(1).unwrap()
+        };
+        let y = (rewards
+            + (next_max * not_done)
+                .unwrap()
+                .affine(cfg.gamma, 0.0)
+                .unwrap())
+        .unwrap()
+        .detach();
+        let q_taken = q.q_values(&obs).unwrap().gather(&actions, 1).unwrap();
+        let diff = (q_taken.squeeze(1).unwrap() - &y).unwrap();
+        let loss = match cfg.loss {
+            TdLoss::Mse => diff.sqr().unwrap().mean_all().unwrap(),
+            TdLoss::Huber => {
+                let a = diff.abs().unwrap();
+                let m = a.clamp(0f32, 1f32).unwrap();
+                ((m.sqr().unwrap() * 0.5).unwrap() + (a - &m).unwrap())
+                    .unwrap()
+                    .mean_all()
+                    .unwrap()
+            }
+        };
+        loss.backward().unwrap()
+    }
+
+    fn values(varmap: &VarMap) -> Vec<(String, Vec<f32>)> {
+        let data = varmap.data().lock().unwrap();
+        let mut all: Vec<_> = data
+            .iter()
+            .map(|(name, var)| {
+                let v = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                (name.clone(), v)
+            })
+            .collect();
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        all
+    }
+
+    #[test]
+    fn td_step_takes_the_autograd_step() {
+        let (obs_dim, dev) = (3, Device::Cpu);
+        let mut rng = StdRng::seed_from_u64(7);
+        let mut rb = ReplayBuffer::new(64, obs_dim);
+        for k in 0..64 {
+            let s: Vec<f32> = (0..obs_dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let s2: Vec<f32> = (0..obs_dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+            rb.push(&s, k % 3, rng.random_range(-1.0..3.0), &s2, k % 7 == 0);
+        }
+        for (loss, double_q) in [(TdLoss::Huber, true), (TdLoss::Mse, false)] {
+            let cfg = DqnConfig {
+                loss,
+                double_q,
+                hidden: vec![16, 8],
+                ..Default::default()
+            };
+            let net = |varmap: &VarMap| {
+                let vb = VarBuilder::from_varmap(varmap, DType::F32, &dev).pp(Q_PREFIX);
+                QPolicy::new(obs_dim, &cfg.hidden, 3, cfg.activation, vb).unwrap()
+            };
+            let (ours, theirs, target) = (VarMap::new(), VarMap::new(), VarMap::new());
+            let (q_ours, q_theirs, q_target) = (net(&ours), net(&theirs), net(&target));
+            uniform_fan_in_mlp(&ours, Q_PREFIX, &q_ours.net, &mut StdRng::seed_from_u64(1))
+                .unwrap();
+            uniform_fan_in_mlp(&target, Q_PREFIX, &q_target.net, &mut rng).unwrap();
+            sync_target(&ours, &theirs, 1.0).unwrap();
+            let adam = |varmap: &VarMap| {
+                Adam::new(
+                    varmap.all_vars(),
+                    AdamConfig {
+                        lr: 0.01,
+                        max_grad_norm: Some(0.5),
+                        ..Default::default()
+                    },
+                )
+            };
+            let (mut opt_ours, mut opt_theirs) = (adam(&ours), adam(&theirs));
+            let mut sample = Sample::default();
+            for _ in 0..5 {
+                rb.sample_into(32, &mut rng, &mut sample);
+                td_step(&q_ours, &q_target, &mut opt_ours, &sample, &cfg, obs_dim).unwrap();
+                let grads = autograd_td_step(&q_theirs, &q_target, &sample, &cfg, obs_dim);
+                opt_theirs.step(&grads).unwrap();
+            }
+            for ((name, a), (_, b)) in values(&ours).iter().zip(values(&theirs)) {
+                for (x, y) in a.iter().zip(&b) {
+                    assert!((x - y).abs() < 1e-5, "{loss:?} {name}: {x} vs {y}");
+                }
+            }
+        }
+    }
 }
