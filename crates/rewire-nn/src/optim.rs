@@ -286,20 +286,21 @@ mod tests {
             crate::grad::clip_grad_norm(&mut g, std::slice::from_ref(&b), 0.5).unwrap();
             theirs.step(&g).unwrap();
         }
-        let x = a
-            .as_tensor()
+        assert_close(&a, &b, 1e-5);
+    }
+
+    fn flat(var: &Var) -> Vec<f32> {
+        var.as_tensor()
             .flatten_all()
             .unwrap()
             .to_vec1::<f32>()
-            .unwrap();
-        let y = b
-            .as_tensor()
-            .flatten_all()
             .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+    }
+
+    fn assert_close(a: &Var, b: &Var, tolerance: f32) {
+        let (x, y) = (flat(a), flat(b));
         for (p, q) in x.iter().zip(&y) {
-            assert!((p - q).abs() < 1e-5, "{x:?} vs {y:?}");
+            assert!((p - q).abs() < tolerance, "{x:?} vs {y:?}");
         }
     }
 
@@ -347,21 +348,7 @@ mod tests {
         let n2 = by_params.step_params(&mapped).unwrap();
         assert!((n1 - n2).abs() < 1e-5 * n1, "{n1} vs {n2}");
         for (a, b) in originals.iter().zip(&copies) {
-            let a = a
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let b = b
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            for (x, y) in a.iter().zip(&b) {
-                assert!((x - y).abs() < 1e-6, "{x} vs {y}");
-            }
+            assert_close(a, b, 1e-6);
         }
     }
 
@@ -378,13 +365,6 @@ mod tests {
             let loss = var.as_tensor().sub(&target).unwrap().sqr().unwrap();
             opt.step(&loss.sum_all().unwrap().backward().unwrap())
                 .unwrap();
-        };
-        let values = |var: &Var| {
-            var.as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
         };
         let a = Var::from_tensor(&init).unwrap();
         let mut ours = Adam::new(vec![a.clone()], config);
@@ -404,14 +384,14 @@ mod tests {
             step(&mut ours, &a);
             step(&mut restored, &b);
         }
-        assert_eq!(values(&a), values(&b));
+        assert_eq!(flat(&a), flat(&b));
         // A fresh optimiser on the same parameters takes other steps.
         let c = Var::from_tensor(&init).unwrap();
         let mut fresh = Adam::new(vec![c.clone()], config);
         for _ in 0..10 {
             step(&mut fresh, &c);
         }
-        assert_ne!(values(&a), values(&c));
+        assert_ne!(flat(&a), flat(&c));
         // Moments of the wrong size or of no variable are refused, and change nothing.
         let short = [0.0f32; 3];
         assert!(restored.set_state(1, |_| Some((&short, &short))).is_err());
