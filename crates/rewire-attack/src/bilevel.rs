@@ -1894,9 +1894,10 @@ mod tests {
     /// `applied = "closed_form"` forwards Δ* = Q̄(s,a) − r − γ Q̄(s',π†(s')) of the last
     /// round's Q̄, and a `q_update = "td"` step moves Q̄(s',π†(s')) only through what it shares
     /// with Q̄(s,a) (here the bias): its bootstrap is frozen, unlike eq. 7's.
-    #[test]
-    fn closed_form_rewards_and_the_td_step_by_hand() {
-        let cfg = BilevelConfig {
+    /// The attacker of the by-hand `q_update = "td"` tests: table networks, one plain SGD step
+    /// of β = 0.1, ε = 2, the closed form applied, Q̄ = `q` (rows: states); `edit` changes more.
+    fn td_by_hand(edit: impl FnOnce(&mut BilevelConfig), q: [[f32; 2]; 2]) -> Bilevel {
+        let mut cfg = BilevelConfig {
             hidden: vec![],
             warmup_rounds: 0,
             epsilon: 2.0,
@@ -1907,9 +1908,26 @@ mod tests {
             applied: Applied::ClosedForm,
             ..BilevelConfig::default()
         };
+        edit(&mut cfg);
         let mut b = two_state(&cfg);
-        set_table(&b.l().q_vars, QBAR_PREFIX, [[2.0, 1.0], [0.5, 3.0]]);
+        set_table(&b.l().q_vars, QBAR_PREFIX, q);
         b.q_plain = b.l().q_net.snapshot().unwrap();
+        b
+    }
+
+    /// Q̄ after an update equals `want[state][action]`.
+    fn assert_q(b: &Bilevel, want: [[f64; 2]; 2]) {
+        let q = table(b, false);
+        for (s, row) in want.iter().enumerate() {
+            for (a, w) in row.iter().enumerate() {
+                assert!(close(q[s][a], *w), "Q̄ {q:?}, want {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn closed_form_rewards_and_the_td_step_by_hand() {
+        let mut b = td_by_hand(|_| {}, [[2.0, 1.0], [0.5, 3.0]]);
         let t = |action: i64, terminated: bool| TransitionRef {
             obs: &S0,
             action: ActionRef::Discrete(action),
@@ -1928,38 +1946,19 @@ mod tests {
         // misses its margin by Φ(1 + 2 − 2) = 1, which adds +1 at Q̄(s0,1) and −1 at Q̄(s0,0).
         // Weights and biases both move by β·gradient.
         b.update().unwrap();
-        let q = table(&b, false);
-        for (got, want) in [
-            (q[0][1], 1.34),
-            (q[0][0], 2.2),
-            (q[1][1], 3.17),
-            (q[1][0], 0.6),
-        ] {
-            assert!(close(got, want), "Q̄ {q:?}");
-        }
+        assert_q(&b, [[2.2, 1.34], [0.6, 3.17]]);
         let p = b.observe(&t(1, false)).unwrap();
         assert!(close(p.delta, 1.34 - 1.0 - 0.9 * 3.17), "Δ* {}", p.delta);
     }
 
     #[test]
     fn trigger_margins_shrink_and_the_polyak_copy_by_hand() {
-        let cfg = BilevelConfig {
-            hidden: vec![],
-            warmup_rounds: 0,
-            epsilon: 2.0,
-            beta: 0.1,
-            optimizer: Optimizer::Sgd,
-            max_grad_norm: None,
-            q_update: QUpdate::Td,
-            applied: Applied::ClosedForm,
-            margins: Margins::Trigger,
-            shrink: 0.5,
-            applied_tau: 0.5,
-            ..BilevelConfig::default()
+        let edit = |cfg: &mut BilevelConfig| {
+            cfg.margins = Margins::Trigger;
+            cfg.shrink = 0.5;
+            cfg.applied_tau = 0.5;
         };
-        let mut b = two_state(&cfg);
-        set_table(&b.l().q_vars, QBAR_PREFIX, [[2.0, 1.0], [2.0, 3.0]]);
-        b.q_plain = b.l().q_net.snapshot().unwrap();
+        let mut b = td_by_hand(edit, [[2.0, 1.0], [2.0, 3.0]]);
         let to_s1 = TransitionRef {
             obs: &S0,
             action: ActionRef::Discrete(1),
@@ -1984,15 +1983,7 @@ mod tests {
         // s1 is: Φ(Q̄(s1,0) + 2 − Q̄(s1,1)) = 1 adds +1 at Q̄(s1,0) and −1 at Q̄(s1,1).
         // Weights move by β·gradient, the per-action biases by β·(their sum).
         b.update().unwrap();
-        let q = table(&b, false);
-        for (got, want) in [
-            (q[0][0], 1.75),
-            (q[1][0], 1.5),
-            (q[0][1], 1.54),
-            (q[1][1], 3.42),
-        ] {
-            assert!(close(got, want), "Q̄ {q:?}");
-        }
+        assert_q(&b, [[1.75, 1.54], [1.5, 3.42]]);
         // The applied copy moved half way (τ = 0.5): Q̄(s0,1) 1.27, Q̄(s1,1) 3.21.
         let p = b.observe(&to_s1).unwrap();
         assert!(close(p.delta, 1.27 - 1.0 - 0.9 * 3.21), "Δ* {}", p.delta);
