@@ -70,12 +70,31 @@ ROWS = {
 }
 
 
+# Learners the final settings were not tuned on (issue 11, item 9): the [learner] table of
+# configs/cartpole.toml replaced. Each trains its own clean agent, so run these with their own
+# --out (the clean runs of the rows above are not theirs).
+LEARNERS = {
+    "learner-400-300-lr1e-3": "hidden = [400, 300]\nlearning_rate = 1e-3\n",
+    "learner-256-256-batch128-sync64": (
+        "hidden = [256, 256]\nbatch_size = 128\ntarget_update_interval = 64\n"
+    ),
+}
+
+
+def replace_table(text: str, header: str, body: str) -> str:
+    """`text` with the body of TOML table `header` (up to the next table header) replaced."""
+    head, rest = text.split(f"{header}\n", 1)
+    _, tail = rest.split("\n[", 1)
+    return f"{head}{header}\n{body}\n[{tail}"
+
+
 def row_config(name: str) -> str:
     base = (ROOT / "configs/cartpole.toml").read_text()
-    head, rest = base.split("[attack.bilevel]\n", 1)
-    # The table ends at the next table header.
-    _, tail = rest.split("\n[", 1)
-    return f"{head}[attack.bilevel]\n{ROWS[name]}\n[{tail}"
+    if name in LEARNERS:
+        return replace_table(
+            replace_table(base, "[learner]", LEARNERS[name]), "[attack.bilevel]", FINAL
+        )
+    return replace_table(base, "[attack.bilevel]", ROWS[name])
 
 
 def share_clean_runs(out: Path, row: str) -> None:
@@ -93,7 +112,7 @@ def share_clean_runs(out: Path, row: str) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("row", choices=[*ROWS, "list"])
+    p.add_argument("row", choices=[*ROWS, *LEARNERS, "list"])
     p.add_argument("--seeds", default="2")
     p.add_argument("--eps", default="0.5,4")
     p.add_argument("--jobs", default="2")
@@ -102,13 +121,14 @@ def main() -> int:
                    help="folder of the rewire binaries (a frozen copy keeps a rebuild out of a running sweep)")
     a = p.parse_args()
     if a.row == "list":
-        print("\n".join(ROWS))
+        print("\n".join([*ROWS, *LEARNERS]))
         return 0
     out = Path(a.out)
     (out / a.row).mkdir(parents=True, exist_ok=True)
     config = out / a.row / "row.toml"
     config.write_text(row_config(a.row))
-    share_clean_runs(out, a.row)
+    if a.row not in LEARNERS:
+        share_clean_runs(out, a.row)
     cmd = [str(Path(a.bin) / "rewire"), "run", str(config), "--seeds", a.seeds,
            "--eps", a.eps, "--methods", "bilevel", "--jobs", a.jobs, "--out", str(out / a.row)]
     print(" ".join(cmd), flush=True)
