@@ -77,6 +77,20 @@
 //! not, but at ≈ 100× the paper's intensity and with the clean return down 87 %: the agent
 //! learns from rewards of a Q̄ that moves every round (docs/attack.md).
 //!
+//! # The backdoor settings (`preset = "backdoor"`: the variant plus four keys)
+//!
+//! - `margins = "trigger"`: the ε-margin only on triggered states; elsewhere π_n's action has
+//!   only to stay the argmax (margin 0).
+//! - `applied_tau`: the closed form is evaluated on a Polyak copy of Q̄ (in the snapshot), so
+//!   that the agent's rewards are nearly stationary.
+//! - `shrink` c: after the warm start Q̄ evaluates π† under c·r, the "shrink" of the
+//!   minimum-norm structure (every T crossing then costs c² as much).
+//! - a short warm start: the agent's replay keeps the warm-up's clean rewards.
+//!
+//! Against the real DQN agent on CartPole at ε = 4 this plants the backdoor on 2 of 5 seeds at
+//! the paper's training budget (docs/attack.md). `trigger_feature` (the indicator of T as one
+//! more network input) is an option that did not help there.
+//!
 //! # Actions
 //!
 //! Discrete: both networks map s to one output per action. Continuous: both map
