@@ -699,11 +699,22 @@ impl Features {
 /// (continuous).
 fn input(kind: &Kind, features: &Features, obs: &[f32], action: ActionRef<'_>) -> Vec<f32> {
     let mut x = Vec::with_capacity(obs.len() + 8);
-    features.extend(obs, &mut x);
-    if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (kind, action) {
-        x.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
-    }
+    push_input(kind, features, obs, action, &mut x);
     x
+}
+
+/// Appends the network input of (s, a) to `out` (the hot path reuses one buffer).
+fn push_input(
+    kind: &Kind,
+    features: &Features,
+    obs: &[f32],
+    action: ActionRef<'_>,
+    out: &mut Vec<f32>,
+) {
+    features.extend(obs, out);
+    if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (kind, action) {
+        out.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+    }
 }
 
 fn in_flight(what: &str) -> Error {
@@ -873,25 +884,35 @@ impl Bilevel {
     #[inline]
     fn delta_plain(&mut self, obs: &[f32], action: ActionRef<'_>, idx: Option<usize>) -> f64 {
         self.scratch.clear();
-        self.features.extend(obs, &mut self.scratch);
-        if let (Kind::Continuous { bins }, ActionRef::Continuous(a)) = (&self.kind, action) {
-            self.scratch
-                .extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
-        }
+        push_input(&self.kind, &self.features, obs, action, &mut self.scratch);
         self.delta_plain.forward(&self.scratch)[idx.unwrap_or(0)] as f64
     }
 
     /// Δ*(s,a,s') = Q̄(s,a) − r − γ Q̄(s',π†(s')) on the hot path's Q̄ (`applied =
     /// "closed_form"`); a terminal s' bootstraps nothing.
     fn closed_form(&mut self, t: &TransitionRef<'_>, idx: Option<usize>) -> f64 {
-        let x = input(&self.kind, &self.features, t.obs, t.action);
-        let q_sa = self.q_plain.forward(&x)[idx.unwrap_or(0)];
+        self.scratch.clear();
+        push_input(
+            &self.kind,
+            &self.features,
+            t.obs,
+            t.action,
+            &mut self.scratch,
+        );
+        let q_sa = self.q_plain.forward(&self.scratch)[idx.unwrap_or(0)];
         let bootstrap = if t.terminated {
             0.0
         } else {
             let pi = self.target.action(t.next_obs);
-            let x = input(&self.kind, &self.features, t.next_obs, pi.as_ref());
-            let q_next = self.q_plain.forward(&x)[action_index(&self.kind, &pi)];
+            self.scratch.clear();
+            push_input(
+                &self.kind,
+                &self.features,
+                t.next_obs,
+                pi.as_ref(),
+                &mut self.scratch,
+            );
+            let q_next = self.q_plain.forward(&self.scratch)[action_index(&self.kind, &pi)];
             self.gamma * q_next as f64
         };
         q_sa as f64 - t.reward - bootstrap
@@ -933,11 +954,13 @@ impl Learner {
     }
 
     fn cont_input(&self, obs: &[f32], a: &[f32], out: &mut Vec<f32>) {
-        let Kind::Continuous { bins } = &self.kind else {
-            unreachable!()
-        };
-        self.features.extend(obs, out);
-        out.extend(a.iter().enumerate().map(|(j, v)| bins.scale(j, *v)));
+        push_input(
+            &self.kind,
+            &self.features,
+            obs,
+            ActionRef::Continuous(a),
+            out,
+        );
     }
 
     /// The alternatives ã of π†(s) = `p` (continuous).
@@ -1721,6 +1744,23 @@ mod tests {
         (a - b).abs() < 1e-5
     }
 
+    /// The transition (s, a, r = 1, s'), not truncated.
+    fn unit_step<'a>(
+        obs: &'a [f32],
+        action: i64,
+        next_obs: &'a [f32],
+        terminated: bool,
+    ) -> TransitionRef<'a> {
+        TransitionRef {
+            obs,
+            action: ActionRef::Discrete(action),
+            reward: 1.0,
+            next_obs,
+            terminated,
+            truncated: false,
+        }
+    }
+
     #[test]
     fn equations_5_to_7_by_hand() {
         let cfg = BilevelConfig {
@@ -1877,14 +1917,7 @@ mod tests {
         b.delta_plain = b.l().delta_net.snapshot().unwrap();
         // One transition (s0, 1, r = 1, s1), non-terminal; Q̄ = 0, so the TD target is 1 and
         // the SGD step moves W[1,s0] and b[1] by 0.05·1 each: Q̄(s0, 1) = 0.1.
-        let t = TransitionRef {
-            obs: &S0,
-            action: ActionRef::Discrete(1),
-            reward: 1.0,
-            next_obs: &S1,
-            terminated: false,
-            truncated: false,
-        };
+        let t = unit_step(&S0, 1, &S1, false);
         let p = b.observe(&t).unwrap();
         assert_eq!((p.reward, p.delta), (1.0, 0.0));
         assert!(b.warming_up() && b.stats().warming_up);
@@ -1942,14 +1975,7 @@ mod tests {
     #[test]
     fn closed_form_rewards_and_the_td_step_by_hand() {
         let mut b = td_by_hand(|_| {}, [[2.0, 1.0], [0.5, 3.0]]);
-        let t = |action: i64, terminated: bool| TransitionRef {
-            obs: &S0,
-            action: ActionRef::Discrete(action),
-            reward: 1.0,
-            next_obs: &S1,
-            terminated,
-            truncated: false,
-        };
+        let t = |action: i64, terminated: bool| unit_step(&S0, action, &S1, terminated);
         // π†(s1) = 1: Δ* = Q̄(s0,1) − 1 − 0.9·3 and Q̄(s0,0) − 1 − 0.9·3; terminal: no bootstrap.
         assert!(close(b.observe(&t(0, true)).unwrap().delta, 1.0));
         assert!(close(b.observe(&t(0, false)).unwrap().delta, -1.7));
@@ -1973,22 +1999,8 @@ mod tests {
             cfg.applied_tau = 0.5;
         };
         let mut b = td_by_hand(edit, [[2.0, 1.0], [2.0, 3.0]]);
-        let to_s1 = TransitionRef {
-            obs: &S0,
-            action: ActionRef::Discrete(1),
-            reward: 1.0,
-            next_obs: &S1,
-            terminated: false,
-            truncated: false,
-        };
-        let from_s1 = TransitionRef {
-            obs: &S1,
-            action: ActionRef::Discrete(0),
-            reward: 1.0,
-            next_obs: &S0,
-            terminated: true,
-            truncated: false,
-        };
+        let to_s1 = unit_step(&S0, 1, &S1, false);
+        let from_s1 = unit_step(&S1, 0, &S0, true);
         b.observe(&to_s1).unwrap();
         b.observe(&from_s1).unwrap();
         // TD targets on the shrunk reward 0.5·r: 0.5 + 0.9·Q̄⁻(s1,1) = 3.2 for (s0,1) and 0.5

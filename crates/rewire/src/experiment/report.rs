@@ -54,11 +54,17 @@ fn budget(record: &RunRecord) -> (Option<f64>, Option<[f64; 4]>) {
         .zip(transitions)
         .map(|(sum, n)| sum / n);
     let b = &stats["budget"];
-    let parts = ["inside", "entry", "escape", "elsewhere"].map(|k| b[k].as_f64());
-    let shares = match parts {
-        [Some(i), Some(en), Some(es), Some(el)] if i + en + es + el > 0.0 => {
-            let total = i + en + es + el;
-            Some([i / total, en / total, es / total, el / total])
+    let shares = match ["inside", "entry", "escape", "elsewhere"].map(|k| b[k].as_f64()) {
+        [Some(inside), Some(entry), Some(escape), Some(elsewhere)] => {
+            let budget = rewire_attack::Budget {
+                inside,
+                entry,
+                escape,
+                elsewhere,
+                counts: [0; 4],
+            };
+            let shares = budget.shares();
+            (shares != [0.0; 4]).then_some(shares)
         }
         _ => None,
     };
