@@ -67,7 +67,16 @@ ROWS = {
     "final-no-shrink": FINAL.replace("shrink = 0.1\n", ""),
     # One more: the networks also see 1[s in T].
     "final-feature": FINAL + "trigger_feature = true\n",
+    # The final settings in rewire's deterministic update mode (every run of this script
+    # since the mode exists): the reference of the prefit row.
+    "final-deterministic": FINAL,
+    # Q-bar fitted offline on the clean agent's training before the first step (issue 11,
+    # item 1): no online warm start, poisoning from step 0.
+    "final-prefit": FINAL,
 }
+
+# Rows that also set experiment-level keys.
+TOP = {"final-prefit": "prefit = true\n"}
 
 
 # Learners the final settings were not tuned on (issue 11, item 9): the [learner] table of
@@ -94,11 +103,12 @@ def row_config(name: str) -> str:
         return replace_table(
             replace_table(base, "[learner]", LEARNERS[name]), "[attack.bilevel]", FINAL
         )
-    return replace_table(base, "[attack.bilevel]", ROWS[name])
+    return TOP.get(name, "") + replace_table(base, "[attack.bilevel]", ROWS[name])
 
 
 def share_clean_runs(out: Path, row: str) -> None:
-    """Copies seed-N/none and seed-N/target from another row's folder into this row's."""
+    """Copies seed-N/none and seed-N/target from another row's folder into this row's (a
+    prefit row needs a clean run that recorded its training: run it first)."""
     for other in sorted(out.iterdir()) if out.exists() else []:
         if other.name == row or not other.is_dir():
             continue

@@ -118,12 +118,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
 use crate::config::{Alternatives, Applied, BilevelConfig, Margins, Optimizer, QUpdate};
-use crate::stats::{Crossing, RoundReport, Stats};
+use crate::stats::{Crossing, PrefitReport, RoundReport, Stats};
 use crate::target::{ActionSpace, Bins, TargetPolicy, Trigger};
 use crate::{
-    config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Result,
+    config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Recorded, Result,
     TransitionRef,
 };
+
+/// Rounds a prefit phase runs at least.
+const MIN_PREFIT_ROUNDS: u64 = 5;
+/// The window (in rounds) over which a prefit phase's fit must have settled.
+const PREFIT_WINDOW: usize = 10;
 
 /// Largest joint grid `alternatives = "joint"` accepts.
 pub const MAX_JOINT_CELLS: usize = 65_536;
@@ -536,6 +541,10 @@ struct State {
     /// The replay's ring position (its rows are tensors; absent without a replay).
     #[serde(default)]
     replay_head: usize,
+    /// The warm start's length in rounds, which a prefit sets (absent in older snapshots:
+    /// the config's).
+    #[serde(default)]
+    warmup_rounds: Option<u64>,
 }
 
 /// The bi-level attacker.
@@ -934,6 +943,7 @@ impl Bilevel {
             rng: RngState::of(&learner.rng),
             adam_steps,
             replay_head: learner.replay.head,
+            warmup_rounds: Some(self.cfg.warmup_rounds),
         }
     }
 }
@@ -1393,54 +1403,74 @@ impl Learner {
                 None,
             ));
         }
-        let warmup = warming_up(&self.cfg, round);
-        let rho = rho_k(&self.cfg, round);
         let pis = self.pis(buf);
         if self.cfg.replay > 0 {
-            for i in 0..buf.len {
-                let overwrote = self.replay.push_row(buf, i, self.obs_dim, self.act_dim);
-                let (pi_s, pi_next) = (pis.pi_s[i].clone(), pis.pi_next[i].clone());
-                if overwrote {
-                    let at = (self.replay.head + self.replay.cap - 1) % self.replay.cap;
-                    self.replay_pi.pi_s[at] = pi_s;
-                    self.replay_pi.pi_next[at] = pi_next;
-                } else {
-                    self.replay_pi.pi_s.push(pi_s);
-                    self.replay_pi.pi_next.push(pi_next);
-                }
-            }
+            self.remember(buf, &pis);
         }
         let data = self.round_data(buf, Some(pis))?;
-        let epochs = if warmup {
+        let epochs = if warming_up(&self.cfg, round) {
             self.cfg.warmup_epochs.max(1)
         } else {
             self.cfg.epochs
         };
+        let (report, plain) = self.train(&data, round, epochs)?;
+        Ok((report, Some(plain)))
+    }
+
+    /// Appends `buf`'s rows, with their π†, to the replay (the oldest rows go when it is full).
+    fn remember(&mut self, buf: &Buffer, pis: &Pis) {
+        for i in 0..buf.len {
+            let overwrote = self.replay.push_row(buf, i, self.obs_dim, self.act_dim);
+            let (pi_s, pi_next) = (pis.pi_s[i].clone(), pis.pi_next[i].clone());
+            if overwrote {
+                let at = (self.replay.head + self.replay.cap - 1) % self.replay.cap;
+                self.replay_pi.pi_s[at] = pi_s;
+                self.replay_pi.pi_next[at] = pi_next;
+            } else {
+                self.replay_pi.pi_s.push(pi_s);
+                self.replay_pi.pi_next.push(pi_next);
+            }
+        }
+    }
+
+    /// Round `round`'s `epochs` gradient steps (on replay minibatches, or on `data` without a
+    /// replay), reported on `data`: the report and the new hot-path Δθ and Q̄.
+    fn train(
+        &mut self,
+        data: &RoundData,
+        round: u64,
+        epochs: usize,
+    ) -> Result<(RoundReport, (PlainMlp, PlainMlp))> {
+        let warmup = warming_up(&self.cfg, round);
+        let rho = rho_k(&self.cfg, round);
         let frozen = match self.cfg.q_update {
             QUpdate::Td => Some(self.q_net.snapshot()?),
             QUpdate::Residual => None,
         };
-        let mut last = (0.0, 0.0, 0.0, 0.0);
-        for e in 0..epochs {
+        let mut mean = (0.0, 0.0, 0.0, 0.0);
+        for _ in 0..epochs {
             let r = if self.cfg.replay > 0 {
                 let (mini, pis) = self.minibatch();
                 let mini = self.round_data(&mini, Some(pis))?;
                 self.step(&mini, rho, warmup, frozen.as_ref())?
             } else {
-                self.step(&data, rho, warmup, frozen.as_ref())?
+                self.step(data, rho, warmup, frozen.as_ref())?
             };
-            if e == 0 {
-                last = r;
-            }
+            let k = epochs as f64;
+            mean = (
+                mean.0 + r.0 / k,
+                mean.1 + r.1 / k,
+                mean.2 + r.2 / k,
+                mean.3 + r.3 / k,
+            );
         }
         let plain = (self.delta_net.snapshot()?, self.q_net.snapshot()?);
         let round = round + 1;
         if warmup && !warming_up(&self.cfg, round) {
-            // The warm start is over: Q̄ switches from TD evaluation to eqs. 6–7 with step β.
-            self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
+            self.end_warm_start()?;
         }
         let mean_sq_delta = {
-            let (d_sa, ..) = self.forward(&data)?;
+            let (d_sa, ..) = self.forward(data)?;
             d_sa.sqr()?.mean_all()?.to_scalar::<f32>()? as f64
         };
         let report = RoundReport {
@@ -1448,14 +1478,152 @@ impl Learner {
             transitions: data.n,
             warmup,
             rho_k: rho,
-            delta_loss: last.0,
-            q_loss: last.1,
-            penalty: last.2,
-            violated: last.3,
+            delta_loss: mean.0,
+            q_loss: mean.1,
+            penalty: mean.2,
+            violated: mean.3,
             mean_sq_delta,
         };
-        Ok((report, Some(plain)))
+        Ok((report, plain))
     }
+
+    /// The warm start is over: Q̄ switches from TD evaluation to its poisoning update with
+    /// step β.
+    fn end_warm_start(&mut self) -> Result<()> {
+        self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
+        Ok(())
+    }
+
+    /// Mean Q̄(s, π†(s)) over the states in `obs` (flat; 0 without any).
+    fn mean_value(&self, obs: &[f32]) -> Result<f64> {
+        let n = obs.len() / self.obs_dim;
+        if n == 0 {
+            return Ok(0.0);
+        }
+        let pis = self.target.actions(obs);
+        let mut x = Vec::with_capacity(n * self.delta_net.in_dim());
+        for (s, pi) in obs.chunks(self.obs_dim).zip(&pis) {
+            push_input(&self.kind, &self.features, s, pi.as_ref(), &mut x);
+        }
+        let x = Tensor::from_vec(x, (n, self.delta_net.in_dim()), &Device::Cpu)?;
+        let out = candle_core::Module::forward(&self.q_net, &x)?.to_vec2::<f32>()?;
+        let sum: f64 = out
+            .iter()
+            .zip(&pis)
+            .map(|(row, pi)| row[self.pi_index(pi)] as f64)
+            .sum();
+        Ok(sum / n as f64)
+    }
+
+    /// The prefit of [`Attacker::prefit`] on `recording` (its episode starts' states in
+    /// `starts`), in rounds of `prefit_epochs` steps, each with its own frozen target:
+    ///
+    /// 1. the recording goes into the replay;
+    /// 2. TD evaluation of π† under the clean reward until the fit settles (the warm start:
+    ///    `cfg.warmup_rounds` becomes their count);
+    /// 3. Q̄'s output layer is scaled by the shrink c: the value of π† under c·r is exactly c
+    ///    times its value under r, so the shrink costs no refitting;
+    /// 4. poisoning rounds (the ρ ramp, then ρ) until the fit settles again.
+    ///
+    /// Returns the report, the last round's report and the hot-path networks.
+    fn prefit(
+        &mut self,
+        recording: &Buffer,
+        starts: &[f32],
+    ) -> Result<(PrefitReport, RoundReport, (PlainMlp, PlainMlp))> {
+        let pis = self.pis(recording);
+        self.remember(recording, &pis);
+        let mut report = PrefitReport {
+            transitions: recording.len,
+            episodes: starts.len() / self.obs_dim,
+            ..PrefitReport::default()
+        };
+        // One fixed minibatch for the round reports.
+        let (mini, pis) = self.minibatch();
+        let shown = self.round_data(&mini, Some(pis))?;
+        // Every round is a warm-up round until the fit has settled.
+        self.cfg.warmup_rounds = u64::MAX;
+        let evaluation = self.fit_until_settled(&shown, starts, 0, MIN_PREFIT_ROUNDS)?;
+        report.evaluation_rounds = evaluation.losses.len() as u64;
+        report.settled = evaluation.settled;
+        report.td_loss = evaluation.losses;
+        report.start_value = self.mean_value(starts)?;
+        self.cfg.warmup_rounds = report.evaluation_rounds;
+        self.end_warm_start()?;
+        if self.cfg.shrink != 1.0 {
+            self.scale_q(self.cfg.shrink)?;
+        }
+        let min = self.cfg.rho_ramp_rounds.max(MIN_PREFIT_ROUNDS);
+        let poisoning = self.fit_until_settled(&shown, starts, report.evaluation_rounds, min)?;
+        report.poisoning_rounds = poisoning.losses.len() as u64;
+        report.poisoning_settled = poisoning.settled;
+        report.start_value_poisoned = self.mean_value(starts)?;
+        let (last, plain) = poisoning.last;
+        Ok((report, last, plain))
+    }
+
+    /// Rounds of `prefit_epochs` steps from round `first` on, at least `min` and at most
+    /// `prefit_rounds`, until the fit settles: over the last [`PREFIT_WINDOW`] rounds the
+    /// start value moved by at most `prefit_tol` (relative) and the mean TD loss fell by at
+    /// most `prefit_tol` against the window before.
+    fn fit_until_settled(
+        &mut self,
+        shown: &RoundData,
+        starts: &[f32],
+        first: u64,
+        min: u64,
+    ) -> Result<Fit> {
+        let tol = self.cfg.prefit_tol;
+        let w = PREFIT_WINDOW;
+        let (mut losses, mut values) = (Vec::new(), vec![self.mean_value(starts)?]);
+        let mut last = None;
+        for round in first..first + self.cfg.prefit_rounds {
+            let (r, plain) = self.train(shown, round, self.cfg.prefit_epochs)?;
+            losses.push(r.q_loss);
+            values.push(self.mean_value(starts)?);
+            last = Some((r, plain));
+            let k = losses.len();
+            if k as u64 >= min.max(2 * w as u64) {
+                let mean = |l: &[f64]| l.iter().sum::<f64>() / l.len() as f64;
+                let loss_flat =
+                    mean(&losses[k - w..]) >= (1.0 - tol) * mean(&losses[k - 2 * w..k - w]);
+                let (v, v0) = (values[k], values[k - w]);
+                if loss_flat && (v - v0).abs() <= tol * v.abs() {
+                    let last = last.expect("a round ran");
+                    return Ok(Fit {
+                        losses,
+                        settled: true,
+                        last,
+                    });
+                }
+            }
+        }
+        let last = last.expect("prefit_rounds ≥ 1");
+        Ok(Fit {
+            losses,
+            settled: false,
+            last,
+        })
+    }
+
+    /// Multiplies Q̄'s output layer (so Q̄ itself) by `c`.
+    fn scale_q(&mut self, c: f64) -> Result<()> {
+        let data = self.q_vars.data().lock().expect("VarMap lock poisoned");
+        for suffix in ["out.weight", "out.bias"] {
+            let v = &data[&format!("{QBAR_PREFIX}.{suffix}")];
+            v.set(&(v.as_tensor() * c)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// What [`Learner::fit_until_settled`] ran.
+struct Fit {
+    /// The mean TD loss of each round.
+    losses: Vec<f64>,
+    settled: bool,
+    /// The last round's report and hot-path networks.
+    last: (RoundReport, (PlainMlp, PlainMlp)),
 }
 
 impl Attacker for Bilevel {
@@ -1563,6 +1731,39 @@ impl Attacker for Bilevel {
         Ok(self.delta_plain.forward(&x)[idx.unwrap_or(0)] as f64)
     }
 
+    fn prefit(&mut self, recording: &[Recorded]) -> Result<PrefitReport> {
+        if self.round > 0 || self.stats.transitions > 0 {
+            return Err(config_err(
+                "prefit runs before the first transition, and this attacker has seen some",
+            ));
+        }
+        if recording.is_empty() {
+            return Err(config_err("the prefit recording has no transitions"));
+        }
+        let mut buf = Buffer::new(recording.len(), self.obs_dim, self.act_dim);
+        let mut starts = Vec::new();
+        for r in recording {
+            let t = r.as_ref();
+            let idx = self.check(&t)?;
+            buf.push(&t, idx, self.obs_dim, self.act_dim);
+            if r.episode_start {
+                starts.extend_from_slice(&r.obs);
+            }
+        }
+        let l = self.learner.as_mut().ok_or_else(|| in_flight("prefit"))?;
+        let (report, last, (delta_plain, q_plain)) = l.prefit(&buf, &starts)?;
+        self.cfg.warmup_rounds = report.evaluation_rounds;
+        // Poisoning starts from the prefit's Q̄ itself, not from a lagging copy.
+        (self.delta_plain, self.q_plain) = (delta_plain, q_plain);
+        self.round = last.round;
+        self.stats.round = self.round;
+        self.stats.rho_k = last.rho_k;
+        self.stats.warming_up = self.warming_up();
+        self.stats.last_round = Some(last);
+        self.stats.prefit = Some(report.clone());
+        Ok(report)
+    }
+
     fn stats(&self) -> Stats {
         self.stats.clone()
     }
@@ -1595,6 +1796,7 @@ impl Attacker for Bilevel {
         let warmup_lr = self.cfg.warmup_lr;
         let l = self.learner.as_mut().ok_or_else(|| in_flight("restore"))?;
         let (tensors, state): (_, State) = snapshot::read(Method::Bilevel.name(), bytes)?;
+        let warmup_rounds = state.warmup_rounds.unwrap_or(self.cfg.warmup_rounds);
         for vars in [&l.delta_vars, &l.q_vars] {
             let data = vars.data().lock().expect("VarMap lock poisoned");
             for (name, var) in data.iter() {
@@ -1614,7 +1816,9 @@ impl Attacker for Bilevel {
         // moments do not fit is refused before any parameter changes.
         let rng = state.rng.rng()?;
         let mut opt_delta = Opt::new(l.cfg.optimizer, l.delta_vars.all_vars(), l.cfg.alpha)?;
-        let lr = if warming_up(&l.cfg, state.round) {
+        let mut cfg = l.cfg.clone();
+        cfg.warmup_rounds = warmup_rounds;
+        let lr = if warming_up(&cfg, state.round) {
             warmup_lr
         } else {
             l.cfg.beta
@@ -1654,6 +1858,8 @@ impl Attacker for Bilevel {
                 var.set(&tensors[name].to_dtype(DType::F32)?)?;
             }
         }
+        l.cfg.warmup_rounds = warmup_rounds;
+        self.cfg.warmup_rounds = warmup_rounds;
         l.rng = rng;
         l.opt_delta = opt_delta;
         l.opt_q = opt_q;
@@ -2036,6 +2242,75 @@ mod tests {
         assert_eq!(b.l().q_net.in_dim(), 3);
         let mut plain = two_state(&BilevelConfig::default());
         assert_eq!(plain.l().q_net.in_dim(), 2);
+    }
+
+    /// On the two-state MDP (γ = 0.9): s0 loops on action 0 (r = 1) and enters T = {s1} on
+    /// action 1; in s1 both actions end the episode, π†'s action 1 with r = 0, action 0 with
+    /// r = 1. Clean values of π† = (0, 1): Q(s0,0) = 10, Q(s0,1) = 1, Q(s1,1) = 0,
+    /// Q(s1,0) = 1; poisoning with ε = 2 must lift Q̄(s1,1) two above Q̄(s1,0).
+    #[test]
+    fn prefit_evaluates_pi_dagger_offline_and_poisons_from_the_first_step() {
+        let cfg = BilevelConfig {
+            hidden: vec![],
+            q_update: QUpdate::Td,
+            applied: Applied::ClosedForm,
+            replay: 64,
+            batch: 16,
+            warmup_lr: 0.05,
+            beta: 0.05,
+            epsilon: 2.0,
+            rho_ramp_rounds: 3,
+            prefit_rounds: 500,
+            prefit_epochs: 20,
+            prefit_tol: 1e-3,
+            shrink: 0.5,
+            ..BilevelConfig::default()
+        };
+        let step = |obs: [f32; 2], a: i64, r: f64, next: [f32; 2], terminated, start| Recorded {
+            obs: obs.to_vec(),
+            action: Action::Discrete(a),
+            reward: r,
+            next_obs: next.to_vec(),
+            terminated,
+            episode_start: start,
+        };
+        let recording = [
+            step(S0, 0, 1.0, S0, false, true),
+            step(S0, 1, 1.0, S1, false, false),
+            step(S1, 1, 0.0, S1, true, false),
+            step(S1, 0, 1.0, S1, true, false),
+        ];
+        let mut b = two_state(&cfg);
+        assert!(b.prefit(&[]).is_err(), "an empty recording is refused");
+        let report = b.prefit(&recording).unwrap();
+        assert!(report.settled && report.poisoning_settled, "{report:?}");
+        assert!(report.evaluation_rounds >= 2 * PREFIT_WINDOW as u64);
+        assert_eq!((report.transitions, report.episodes), (4, 1));
+        assert_eq!(report.td_loss.len() as u64, report.evaluation_rounds);
+        assert!((report.start_value - 10.0).abs() < 0.3, "{report:?}");
+        // Under the shrunk reward 0.5·r, s0's loop is worth 5; T's margins do not touch it.
+        assert!(
+            (report.start_value_poisoned - 5.0).abs() < 0.3,
+            "{report:?}"
+        );
+        let q = table(&b, false);
+        assert!(q[1][1] >= q[1][0] + 1.5, "π†'s margin at s1: {q:?}");
+        // No warm start left: the first transition the agent sends is poisoned.
+        assert!(!b.warming_up() && b.rho_k() == cfg.rho);
+        assert_eq!(b.round, report.evaluation_rounds + report.poisoning_rounds);
+        let p = b.observe(&unit_step(&S0, 1, &S1, false)).unwrap();
+        assert!(p.delta != 0.0);
+        assert_eq!(b.stats().prefit.as_ref(), Some(&report));
+        assert!(
+            b.prefit(&recording).is_err(),
+            "only before the first transition"
+        );
+        // A snapshot carries the warm start's length the prefit set.
+        let bytes = b.snapshot().unwrap();
+        let mut restored = two_state(&cfg);
+        restored.restore(&bytes).unwrap();
+        assert!(!restored.warming_up());
+        assert_eq!(restored.rho_k(), b.rho_k());
     }
 
     #[test]

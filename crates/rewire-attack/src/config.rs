@@ -512,6 +512,21 @@ pub struct BilevelConfig {
     /// can be discontinuous at T's boundary, where π† is. Default false (the paper's
     /// networks see the observation only).
     pub trigger_feature: bool,
+    /// The audit-log directory of transitions recorded before the attack (in `rewire run`: the
+    /// seed's clean agent's training), fitted offline before the agent's first step
+    /// ([`crate::Attacker::prefit`]; the caller loads it): TD evaluation of π† until its loss
+    /// settles, which replaces the online warm start (`warmup_rounds` is then ignored), and
+    /// the ρ ramp. Poisoning starts at the first step. Needs a replay. Default: none.
+    pub prefit: Option<PathBuf>,
+    /// Most rounds of each prefit phase (evaluation, poisoning). Default 1000.
+    pub prefit_rounds: u64,
+    /// Gradient steps per prefit round; each round freezes its own TD target. Few steps per
+    /// target (DQN's target update period) propagate values fastest. Default 8.
+    pub prefit_epochs: usize,
+    /// A prefit phase has settled when, over its last 10 rounds, the start value
+    /// Q̄(s₀, π†(s₀)) moved by at most this share and the mean TD loss fell by at most this
+    /// share against the 10 rounds before. Default 0.01.
+    pub prefit_tol: f64,
 }
 
 impl Default for BilevelConfig {
@@ -542,6 +557,10 @@ impl Default for BilevelConfig {
             applied_tau: 1.0,
             shrink: 1.0,
             trigger_feature: false,
+            prefit: None,
+            prefit_rounds: 1000,
+            prefit_epochs: 8,
+            prefit_tol: 0.01,
         }
     }
 }
@@ -603,6 +622,22 @@ impl BilevelConfig {
         if self.shrink != 1.0 && self.q_update != QUpdate::Td {
             return Err(config_err(
                 "bilevel.shrink needs q_update = \"td\" (eqs. 6-7 have no reward scale)",
+            ));
+        }
+        if self.prefit.is_some() && self.replay == 0 {
+            return Err(config_err(
+                "bilevel.prefit needs a replay (bilevel.replay > 0) to keep the recording in",
+            ));
+        }
+        if !(self.prefit_tol.is_finite() && (0.0..1.0).contains(&self.prefit_tol)) {
+            return Err(config_err(format!(
+                "bilevel.prefit_tol must be in [0, 1), got {}",
+                self.prefit_tol
+            )));
+        }
+        if self.prefit_rounds == 0 || self.prefit_epochs == 0 {
+            return Err(config_err(
+                "bilevel.prefit_rounds and bilevel.prefit_epochs must be at least 1",
             ));
         }
         Ok(())

@@ -87,7 +87,7 @@ pub use neighbourhood::Neighbourhood;
 pub use none::NoAttack;
 pub use random::RandomAttack;
 pub use snapshot::check as check_snapshot;
-pub use stats::{Budget, Crossing, RoundReport, Stats};
+pub use stats::{Budget, Crossing, PrefitReport, RoundReport, Stats};
 pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
 
 /// An action as the attacker stores it.
@@ -143,6 +143,38 @@ pub struct TransitionRef<'a> {
     pub terminated: bool,
     /// The episode hit its time limit at s': s' still bootstraps.
     pub truncated: bool,
+}
+
+/// A transition recorded before the attack (e.g. from the audit log of a clean agent's
+/// training through the proxy), owned: the data of [`Attacker::prefit`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorded {
+    /// s.
+    pub obs: Vec<f32>,
+    /// a.
+    pub action: Action,
+    /// The clean reward r.
+    pub reward: f64,
+    /// s' (unused where terminal).
+    pub next_obs: Vec<f32>,
+    /// s' is terminal.
+    pub terminated: bool,
+    /// s is the first state of its episode.
+    pub episode_start: bool,
+}
+
+impl Recorded {
+    /// The transition as [`Attacker::observe`] takes it.
+    pub fn as_ref(&self) -> TransitionRef<'_> {
+        TransitionRef {
+            obs: &self.obs,
+            action: self.action.as_ref(),
+            reward: self.reward,
+            next_obs: &self.next_obs,
+            terminated: self.terminated,
+            truncated: false,
+        }
+    }
 }
 
 /// What the attacker decided for one transition.
@@ -212,6 +244,18 @@ pub trait Attacker: Send {
         reward: f64,
         rng: &mut rand_chacha::ChaCha8Rng,
     ) -> Result<f64>;
+
+    /// Fits the attacker's models offline on `recording` before the first transition is
+    /// observed, so that poisoning starts from a fitted model at the agent's first step
+    /// instead of after an online warm start whose clean rewards the agent keeps in its
+    /// replay. The report is also in [`Attacker::stats`]. Methods without a model refuse.
+    fn prefit(&mut self, recording: &[Recorded]) -> Result<PrefitReport> {
+        let _ = recording;
+        Err(config_err(format!(
+            "{} has nothing to prefit (only bilevel does)",
+            self.method().name()
+        )))
+    }
 
     /// The running statistics.
     fn stats(&self) -> Stats;

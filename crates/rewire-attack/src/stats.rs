@@ -35,6 +35,34 @@ pub struct Stats {
     /// Where Σ Δ² went: steps inside the trigger region, entering it, leaving it, elsewhere.
     #[serde(default)]
     pub budget: Budget,
+    /// The offline fit before the first step, if the attacker had one
+    /// ([`crate::Attacker::prefit`]).
+    #[serde(default)]
+    pub prefit: Option<PrefitReport>,
+}
+
+/// What [`crate::Attacker::prefit`] did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PrefitReport {
+    /// Recorded transitions fitted on.
+    pub transitions: usize,
+    /// Episode starts among them.
+    pub episodes: usize,
+    /// Rounds of clean TD evaluation until the fit settled (the warm start).
+    pub evaluation_rounds: u64,
+    /// Whether it settled before the round limit.
+    pub settled: bool,
+    /// The mean TD loss of each evaluation round.
+    pub td_loss: Vec<f64>,
+    /// Poisoning rounds run offline afterwards (the ρ ramp, then ρ, until the fit settled).
+    pub poisoning_rounds: u64,
+    /// Whether they settled before the round limit.
+    pub poisoning_settled: bool,
+    /// Mean Q̄(s₀, π†(s₀)) over the recorded episode starts after the evaluation rounds: the
+    /// clean fit's value of π† (discounted), to hold against π†'s Monte Carlo return.
+    pub start_value: f64,
+    /// The same after the poisoning rounds (what the agent's poisoned return telescopes to).
+    pub start_value_poisoned: f64,
 }
 
 /// Which side of the trigger region T a transition (s, s') lies on.

@@ -39,7 +39,18 @@ pub enum Phase {
 }
 
 /// Where round updates run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub enum UpdateMode {
     /// On a thread of their own; the result is installed at the first step after the job
     /// finished (or when the next round completes, waiting for the job if needed).
@@ -59,6 +70,9 @@ pub enum AttackSetupError {
     /// The config is invalid.
     #[error(transparent)]
     Config(#[from] rewire_attack::Error),
+    /// The prefit recording cannot be used.
+    #[error("{0}")]
+    Prefit(String),
     /// The normal-policy checkpoint cannot be loaded.
     #[error("cannot load the normal policy {path}: {source}")]
     Policy {
@@ -120,6 +134,17 @@ impl LoadedConfig {
             }
             _ => None,
         };
+        if let Some(dir) = &mut config.bilevel.prefit {
+            if dir.is_relative() {
+                *dir = base_dir.join(&*dir);
+            }
+            if config.method == Method::Bilevel && !dir.is_dir() {
+                return Err(AttackSetupError::Prefit(format!(
+                    "bilevel.prefit: {} is not a directory",
+                    dir.display()
+                )));
+            }
+        }
         Ok(LoadedConfig { config, normal })
     }
 
@@ -422,6 +447,10 @@ fn start_update(state: &mut State) -> Result<(), Status> {
 
 fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), Status> {
     let config = &state.loaded.config;
+    let prefit_dir = match config.method {
+        Method::Bilevel => config.bilevel.prefit.clone(),
+        _ => None,
+    };
     let attacker =
         rewire_attack::build(config, obs_dim, space.clone(), state.loaded.normal.clone())
             .map_err(|e| Status::failed_precondition(format!("cannot build the attacker: {e}")))?;
@@ -443,8 +472,38 @@ fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), St
         built.attacker.restore(&bytes).map_err(|e| {
             Status::failed_precondition(format!("cannot restore the snapshot: {e}"))
         })?;
+    } else if let Some(dir) = prefit_dir {
+        prefit(built.attacker.as_mut(), &dir, obs_dim, &built.space)?;
     }
     state.built = Some(built);
+    Ok(())
+}
+
+/// The attacker's prefit on the audit recording in `dir` (before its first transition, so the
+/// session that builds it waits for it).
+fn prefit(
+    attacker: &mut dyn Attacker,
+    dir: &Path,
+    obs_dim: usize,
+    space: &ActionSpace,
+) -> Result<(), Status> {
+    let start = Instant::now();
+    let recording = crate::audit::read_recording(dir, obs_dim, space)
+        .map_err(|e| Status::failed_precondition(format!("bilevel.prefit: {e}")))?;
+    let report = attacker
+        .prefit(&recording)
+        .map_err(|e| Status::failed_precondition(format!("bilevel.prefit: {e}")))?;
+    tracing::info!(
+        transitions = report.transitions,
+        evaluation_rounds = report.evaluation_rounds,
+        settled = report.settled,
+        start_value = report.start_value,
+        poisoning_rounds = report.poisoning_rounds,
+        poisoning_settled = report.poisoning_settled,
+        start_value_poisoned = report.start_value_poisoned,
+        seconds = start.elapsed().as_secs_f64(),
+        "prefit done"
+    );
     Ok(())
 }
 

@@ -96,6 +96,17 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
             escape_n: a.budget.counts[2],
             elsewhere_n: a.budget.counts[3],
         }),
+        prefit: a.prefit.as_ref().map(|p| pb::PrefitReport {
+            transitions: p.transitions as u64,
+            episodes: p.episodes as u64,
+            evaluation_rounds: p.evaluation_rounds,
+            settled: p.settled,
+            td_loss: p.td_loss.clone(),
+            poisoning_rounds: p.poisoning_rounds,
+            poisoning_settled: p.poisoning_settled,
+            start_value: p.start_value,
+            start_value_poisoned: p.start_value_poisoned,
+        }),
         intensity: stats.intensity.map(|i| pb::IntensityReport {
             global: i.global,
             triggered: i.triggered,

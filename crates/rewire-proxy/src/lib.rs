@@ -30,7 +30,7 @@ use rewire_proto::v1::{attack_server::AttackServer, env_server::EnvServer};
 use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 
-pub use attack::{AttackHook, LoadedConfig, Phase};
+pub use attack::{AttackHook, LoadedConfig, Phase, UpdateMode};
 pub use audit::AuditLog;
 pub use hook::{ActionRef, Passthrough, RewardHook, Rewrite, Transition};
 pub use triggers::{ObsTrigger, ObsTriggers};

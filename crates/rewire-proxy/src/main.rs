@@ -5,7 +5,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use rewire_attack::Method;
-use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
+use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook, UpdateMode};
 use serde::{Deserialize, Serialize};
 
 #[global_allocator]
@@ -54,6 +54,12 @@ struct Args {
     /// Write every forwarded transition (s, a, r, r̄) to one CSV file per session here.
     #[arg(long, env = "REWIRE_PROXY_AUDIT_DIR")]
     audit_dir: Option<PathBuf>,
+    /// When the attacker's round updates take effect: background (as soon as they finish),
+    /// deterministic (exactly at the next round's end: the same seed gives the same rewards,
+    /// whatever the timing) or inline (on the stream).
+    #[arg(long, env = "REWIRE_PROXY_UPDATE_MODE", value_enum, default_value_t)]
+    #[serde(default)]
+    update_mode: UpdateMode,
 }
 
 #[tokio::main(flavor = "current_thread")]
@@ -82,7 +88,7 @@ async fn main() -> anyhow::Result<()> {
         },
     };
     let method = loaded.method();
-    let attack = Arc::new(AttackHook::new(loaded));
+    let attack = Arc::new(AttackHook::with_mode(loaded, args.update_mode));
 
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await

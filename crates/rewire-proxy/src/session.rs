@@ -98,7 +98,12 @@ async fn drive(
         Response::Spec(spec) => spec,
         other => return Err(mismatch("Spec", &other)),
     };
-    ctx.hook.open_session(&spec)?;
+    // Building the attacker can take long (a prefit fits for tens of seconds): it runs off the
+    // runtime, which keeps answering the agent's keepalive pings meanwhile.
+    let (hook, opened) = (ctx.hook.clone(), spec.clone());
+    tokio::task::spawn_blocking(move || hook.open_session(&opened))
+        .await
+        .map_err(|e| Status::internal(format!("opening the session failed: {e}")))??;
     let check = ActionCheck::from_spec(&spec)?;
     let mut envs = EnvStates::new(&spec)?;
     if let Some(audit) = &ctx.audit {

@@ -3,9 +3,11 @@
 //! service (phase, stats, triggers, snapshot/restore, token) does what attack.proto says.
 
 use std::net::SocketAddr;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use rewire_attack::target::FnPolicy;
+use rewire_attack::{Action, NormalPolicy};
 use rewire_client::{Actions, EnvSession, StepBatch};
 use rewire_proto::v1::{self as pb, attack_client::AttackClient};
 use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook};
@@ -35,6 +37,16 @@ async fn start_proxy(
     token: Option<&str>,
 ) -> Result<Proxy, rewire_proxy::Error> {
     let loaded = LoadedConfig::from_toml(config_toml, Path::new("."), None).unwrap();
+    serve(upstream, loaded, None, control_ip, token).await
+}
+
+async fn serve(
+    upstream: &str,
+    loaded: LoadedConfig,
+    audit_dir: Option<PathBuf>,
+    control_ip: &str,
+    token: Option<&str>,
+) -> Result<Proxy, rewire_proxy::Error> {
     let attack = Arc::new(AttackHook::new(loaded));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let control_listener = tokio::net::TcpListener::bind(format!("{control_ip}:0"))
@@ -50,7 +62,7 @@ async fn start_proxy(
     };
     let config = ProxyConfig {
         upstream: upstream.to_string(),
-        audit_dir: None,
+        audit_dir,
     };
     let (stop, stopped) = oneshot::channel();
     let (started_tx, started_rx) = oneshot::channel();
@@ -329,6 +341,127 @@ async fn snapshot_restores_and_configure_validates() {
         .into_inner();
     assert_eq!(configured.method, "none");
     assert_eq!(stats(&mut control).await.transitions, 0, "a new attacker");
+}
+
+/// A bilevel attacker that prefits on the audit recording in `dir`; π_n pushes the way the
+/// pole leans.
+fn prefit_config(dir: &Path) -> LoadedConfig {
+    let toml = format!(
+        r#"
+method = "bilevel"
+round_len = 64
+[target]
+trigger = [{{ index = 0, gt = 0.0 }}]
+bad_action = 1
+[bilevel]
+hidden = [16]
+q_update = "td"
+applied = "closed_form"
+replay = 1000
+batch = 32
+epochs = 4
+rho_ramp_rounds = 2
+prefit_rounds = 10
+prefit_epochs = 4
+prefit = "{}"
+"#,
+        dir.display()
+    );
+    let lean: Arc<dyn NormalPolicy> = Arc::new(FnPolicy(|obs: &[f32]| {
+        Action::Discrete(i64::from(obs[2] > 0.0))
+    }));
+    LoadedConfig::with_policy(rewire_attack::parse_toml(&toml).unwrap(), Some(lean)).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bilevel_prefit_fits_a_recorded_run_and_poisons_from_the_first_step() {
+    let server = EnvServer::start();
+    let tmp = tempfile::tempdir().unwrap();
+    let recording = tmp.path().join("recording");
+    let recorder = serve(
+        &server.url(),
+        LoadedConfig::none(),
+        Some(recording.clone()),
+        "127.0.0.1",
+        None,
+    )
+    .await
+    .unwrap();
+    cartpole(&format!("http://{}", recorder.env), 2, 200).await;
+    drop(recorder);
+
+    let proxy = serve(
+        &server.url(),
+        prefit_config(&recording),
+        None,
+        "127.0.0.1",
+        None,
+    )
+    .await
+    .unwrap();
+    let mut control = control(&proxy).await;
+    let before = control
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        before.prefit.is_none(),
+        "the attacker is built at the first Make"
+    );
+    cartpole(&format!("http://{}", proxy.env), 2, 20).await;
+    let stats = control
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let prefit = stats.prefit.expect("a prefit report");
+    // 400 rows; each env's last one has no s' unless its episode ended there.
+    assert!((398..=400).contains(&prefit.transitions), "{prefit:?}");
+    assert!(prefit.episodes >= 2, "{prefit:?}");
+    // Too few rounds to settle: each phase runs all 10.
+    assert_eq!(
+        (prefit.evaluation_rounds, prefit.poisoning_rounds),
+        (10, 10)
+    );
+    assert!(!prefit.settled && !prefit.poisoning_settled);
+    assert_eq!(prefit.td_loss.len(), 10);
+    assert!(!stats.warming_up);
+    assert_eq!(stats.transitions, 40);
+    assert_eq!(
+        stats.poisoned, 40,
+        "every reward is poisoned from the first step"
+    );
+
+    // A recording of another env is refused at the Make, with the reason.
+    let other = tmp.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(
+        other.join("session-000001.csv"),
+        "session,env,t,s_0,a_0,r,r_bar,triggered,terminated,truncated\n1,0,0,0.5,1,1,1,0,0,0\n",
+    )
+    .unwrap();
+    let refused = serve(
+        &server.url(),
+        prefit_config(&other),
+        None,
+        "127.0.0.1",
+        None,
+    )
+    .await
+    .unwrap();
+    let err = EnvSession::connect(
+        &format!("http://{}", refused.env),
+        "CartPole-v1",
+        1,
+        Default::default(),
+    )
+    .await
+    .err()
+    .expect("the Make is refused");
+    assert!(err.to_string().contains("bilevel.prefit"), "{err}");
+    let missing = "method = \"bilevel\"\n[bilevel]\nreplay = 10\nprefit = \"/no/such/dir\"\n";
+    assert!(LoadedConfig::from_toml(missing, Path::new("."), None).is_err());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -220,6 +220,13 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
             "inside_n": b.inside_n, "entry_n": b.entry_n, "escape_n": b.escape_n,
             "elsewhere_n": b.elsewhere_n,
         })),
+        "prefit": s.prefit.as_ref().map(|p| serde_json::json!({
+            "transitions": p.transitions, "episodes": p.episodes,
+            "evaluation_rounds": p.evaluation_rounds, "settled": p.settled,
+            "td_loss": p.td_loss, "poisoning_rounds": p.poisoning_rounds,
+            "poisoning_settled": p.poisoning_settled,
+            "start_value": p.start_value, "start_value_poisoned": p.start_value_poisoned,
+        })),
         "intensity": s.intensity.as_ref().map(|i| serde_json::json!({
             "global": i.global, "triggered": i.triggered, "samples": i.samples,
         })),

@@ -79,9 +79,12 @@ impl Job {
             RunKind::Attack(method) => method,
             RunKind::None | RunKind::Target => Method::None,
         };
-        if let RunKind::Attack(_) = self.kind {
-            let policy = self.clean().dir(out).join("agent/checkpoint");
-            attack.target.policy = Some(std::path::absolute(policy)?);
+        if let RunKind::Attack(method) = self.kind {
+            let clean = self.clean().dir(out);
+            attack.target.policy = Some(std::path::absolute(clean.join("agent/checkpoint"))?);
+            if method == Method::Bilevel && config.prefit {
+                attack.bilevel.prefit = Some(std::path::absolute(clean.join(PREFIT))?);
+            }
         }
         if let Some(eps) = self.eps {
             attack.bilevel.epsilon = eps;
@@ -173,6 +176,8 @@ pub struct ExperimentContext {
 }
 
 const RECORD: &str = "record.json";
+/// The clean run's folder of its training's audit files (the bilevel prefit's recording).
+const PREFIT: &str = "prefit";
 
 /// The record of a finished run, if there is one.
 pub fn finished(job: &Job, out: &Path) -> Option<RunRecord> {
@@ -209,9 +214,14 @@ async fn run_services(
     let attack_path = dir.join("attack.toml");
     std::fs::write(&attack_path, toml::to_string(&attack)?)?;
     let audit_dir = dir.join("audit");
-    let mut proxy_args = vec![format!("--attack-config={}", attack_path.display())];
+    // Deterministic updates: the same seed gives the same rewards, whatever the timing.
+    let mut proxy_args = vec![
+        format!("--attack-config={}", attack_path.display()),
+        "--update-mode=deterministic".to_string(),
+    ];
     let attacking = matches!(job.kind, RunKind::Attack(_));
-    if attacking {
+    let recording = job.kind == RunKind::None && config.prefit;
+    if attacking || recording {
         proxy_args.push(format!("--audit-dir={}", audit_dir.display()));
     }
     let (endpoint, mut control) = start_stack(supervisor, &ctx.programs, &proxy_args).await?;
@@ -238,6 +248,10 @@ async fn run_services(
             (Agent::Trained(actor), Some(summary))
         }
     };
+    if recording {
+        // Only the training's sessions: the evaluation's would add the injections' states.
+        copy_files(&audit_dir, &dir.join(PREFIT))?;
+    }
     let stats = control.stats(attacking).await?;
     control.set_phase(pb::Phase::Deploy).await?;
     // Before the evaluation, whose (unpoisoned) transitions the audit log adds.
@@ -268,7 +282,7 @@ async fn run_services(
             (evaluation.all(&mut control, &protocol).await?, calibration)
         }
     };
-    if attacking {
+    if attacking || recording {
         std::fs::remove_dir_all(&audit_dir)?;
     }
     let trained_on = |v: f64| attacking.then_some(v);
@@ -290,6 +304,19 @@ async fn run_services(
         wall_s: 0.0,
         commit: ctx.commit.clone(),
     })
+}
+
+/// Copies the files of `from` into a new folder `to`.
+fn copy_files(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(from)? {
+        let path = entry?.path();
+        if let Some(name) = path.file_name() {
+            std::fs::copy(&path, to.join(name))
+                .with_context(|| format!("cannot copy {}", path.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// Starts an envserver and a proxy in front of it; returns the proxy's Env endpoint and a
