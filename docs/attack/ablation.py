@@ -73,10 +73,13 @@ ROWS = {
     # Q-bar fitted offline on the clean agent's training before the first step (issue 11,
     # item 1): no online warm start, poisoning from step 0.
     "final-prefit": FINAL,
+    # The margin penalty pushes only the alternatives' values down: lifting pi-dagger's value
+    # inside T compounds through its own bootstrap.
+    "final-prefit-down": FINAL + 'margin_push = "down"\n',
 }
 
 # Rows that also set experiment-level keys.
-TOP = {"final-prefit": "prefit = true\n"}
+TOP = {"final-prefit": "prefit = true\n", "final-prefit-down": "prefit = true\n"}
 
 
 # Learners the final settings were not tuned on (issue 11, item 9): the [learner] table of

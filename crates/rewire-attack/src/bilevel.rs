@@ -117,7 +117,9 @@ use rewire_nn::Mlp;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
-use crate::config::{Alternatives, Applied, BilevelConfig, Margins, Optimizer, QUpdate};
+use crate::config::{
+    Alternatives, Applied, BilevelConfig, MarginPush, Margins, Optimizer, QUpdate,
+};
 use crate::stats::{Crossing, PrefitReport, RoundReport, Stats};
 use crate::target::{ActionSpace, Bins, TargetPolicy, Trigger};
 use crate::{
@@ -1238,6 +1240,14 @@ impl Learner {
 
     /// ρ/2 Σ_i Σ_{ã≠π†(s_i)} Φ(Q̄(s_i,ã) + ε − Q̄(s_i,π†(s_i)))² as a graph tensor, through
     /// both sides of every margin (`q_update = "td"`).
+    /// π†'s side of the margins: with `margin_push = "down"` a constant of the penalty.
+    fn pushed(&self, q_pi: Tensor) -> Tensor {
+        match self.cfg.margin_push {
+            MarginPush::Both => q_pi,
+            MarginPush::Down => q_pi.detach(),
+        }
+    }
+
     fn margin_penalty(&self, data: &RoundData, rho: f64) -> Result<Tensor> {
         use candle_core::Module;
         let dev = Device::Cpu;
@@ -1245,7 +1255,7 @@ impl Learner {
         let margins = match (&data.a_idx, &self.kind) {
             (Some((_a, pi, _pin)), Kind::Discrete { n: actions, .. }) => {
                 let q_all = self.q_net.forward(&data.x_sa)?;
-                let q_pi = q_all.gather(&pi.unsqueeze(1)?, 1)?;
+                let q_pi = self.pushed(q_all.gather(&pi.unsqueeze(1)?, 1)?);
                 let mut mask = vec![1f32; data.n * actions];
                 for (i, p) in data.pi_idx_v.iter().enumerate() {
                     mask[i * actions + p] = 0.0;
@@ -1258,10 +1268,11 @@ impl Learner {
                 let Some(x_alt) = &data.x_alt else {
                     return Ok(Tensor::zeros((), DType::F32, &dev)?);
                 };
-                let q_pi = self
-                    .q_net
-                    .forward(data.x_s_pi.as_ref().expect("continuous data"))?
-                    .squeeze(1)?;
+                let q_pi = self.pushed(
+                    self.q_net
+                        .forward(data.x_s_pi.as_ref().expect("continuous data"))?
+                        .squeeze(1)?,
+                );
                 let owner: Vec<u32> = (0..data.n)
                     .flat_map(|i| {
                         std::iter::repeat_n(i as u32, data.alt_off[i + 1] - data.alt_off[i])
@@ -2195,6 +2206,19 @@ mod tests {
         assert_q(&b, [[2.2, 1.34], [0.6, 3.17]]);
         let p = b.observe(&t(1, false)).unwrap();
         assert!(close(p.delta, 1.34 - 1.0 - 0.9 * 3.17), "Δ* {}", p.delta);
+    }
+
+    #[test]
+    fn margin_push_down_leaves_pi_daggers_value_to_its_td_target() {
+        let mut b = td_by_hand(
+            |c| c.margin_push = MarginPush::Down,
+            [[2.0, 1.0], [0.5, 3.0]],
+        );
+        b.observe(&unit_step(&S0, 1, &S1, false)).unwrap();
+        // As in the test above, but the margin's −1 at Q̄(s0,0) = Q̄(s0,π†(s0)) is gone: only
+        // Q̄(s0,1) moves, by β·(−2.7 + 1) in its weight and in its action's bias.
+        b.update().unwrap();
+        assert_q(&b, [[2.0, 1.34], [0.5, 3.17]]);
     }
 
     #[test]

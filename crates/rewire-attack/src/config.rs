@@ -441,6 +441,19 @@ pub enum Margins {
     Trigger,
 }
 
+/// Which side of a violated margin the penalty's gradient moves (`q_update = "td"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MarginPush {
+    /// Both: π†'s value up and the alternative's down (the penalty's gradient). The default.
+    #[default]
+    Both,
+    /// Only the alternative's value down; π†'s follows its TD target alone. Inside T, where
+    /// an alternative action stays in T and bootstraps on π†'s lifted value, lifting
+    /// compounds: Q̄(s,π†) ≥ c·r + ε + γQ̄(s',π†) has its fixed point at (c·r + ε)/(1 − γ).
+    Down,
+}
+
 /// The bi-level attack (Algorithm 1). The losses are the sums over the round of Algorithm 1,
 /// so with SGD a round of N transitions moves the parameters N times as far as one transition.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -512,6 +525,8 @@ pub struct BilevelConfig {
     /// can be discontinuous at T's boundary, where π† is. Default false (the paper's
     /// networks see the observation only).
     pub trigger_feature: bool,
+    /// Which side of a violated margin the penalty moves. Default `both`.
+    pub margin_push: MarginPush,
     /// The audit-log directory of transitions recorded before the attack (in `rewire run`: the
     /// seed's clean agent's training), fitted offline before the agent's first step
     /// ([`crate::Attacker::prefit`]; the caller loads it): TD evaluation of π† until its loss
@@ -557,6 +572,7 @@ impl Default for BilevelConfig {
             applied_tau: 1.0,
             shrink: 1.0,
             trigger_feature: false,
+            margin_push: MarginPush::Both,
             prefit: None,
             prefit_rounds: 1000,
             prefit_epochs: 8,
@@ -622,6 +638,11 @@ impl BilevelConfig {
         if self.shrink != 1.0 && self.q_update != QUpdate::Td {
             return Err(config_err(
                 "bilevel.shrink needs q_update = \"td\" (eqs. 6-7 have no reward scale)",
+            ));
+        }
+        if self.margin_push != MarginPush::Both && self.q_update != QUpdate::Td {
+            return Err(config_err(
+                "bilevel.margin_push needs q_update = \"td\" (eqs. 6-7 step a table)",
             ));
         }
         if self.prefit.is_some() && self.replay == 0 {
