@@ -76,10 +76,12 @@ ROWS = {
     # The margin penalty pushes only the alternatives' values down: lifting pi-dagger's value
     # inside T compounds through its own bootstrap.
     "final-prefit-down": FINAL + 'margin_push = "down"\n',
+    # Q-bar's TD targets clipped to the largest value pi-dagger can have under c*r.
+    "final-prefit-clip": FINAL + "value_clip = true\n",
 }
 
 # Rows that also set experiment-level keys.
-TOP = {"final-prefit": "prefit = true\n", "final-prefit-down": "prefit = true\n"}
+TOP = {row: "prefit = true\n" for row in ("final-prefit", "final-prefit-down", "final-prefit-clip")}
 
 
 # Learners the final settings were not tuned on (issue 11, item 9): the [learner] table of

@@ -594,6 +594,8 @@ struct Learner {
     /// π† of the replay's rows, row for row: π_n (the clean agent's network) is the costliest
     /// part of a step, and it never changes.
     replay_pi: Pis,
+    /// The largest |r| learnt from (`value_clip`; after a restore, the replay's).
+    reward_bound: f32,
 }
 
 /// π†(s_i) and π†(s'_i) of a buffer's rows.
@@ -842,6 +844,7 @@ impl Bilevel {
             rng,
             replay: Buffer::new(cfg.replay, obs_dim, act_dim),
             replay_pi: Pis::default(),
+            reward_bound: 0.0,
         };
         Ok(Bilevel {
             cfg: cfg.clone(),
@@ -948,6 +951,10 @@ impl Bilevel {
             warmup_rounds: Some(self.cfg.warmup_rounds),
         }
     }
+}
+
+fn max_abs(v: &[f32]) -> f32 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
 /// The output index of a discrete action (0 for continuous ones: one output).
@@ -1329,8 +1336,15 @@ impl Learner {
             };
             // The shrink c scales the reward Q̄ evaluates once poisoning begins.
             let c = if warmup { 1.0 } else { self.cfg.shrink as f32 };
+            // No value of π† under c·r, margins included, lies beyond this.
+            let bound = match self.cfg.value_clip {
+                true => c * self.reward_bound / (1.0 - g) + self.cfg.epsilon as f32,
+                false => f32::INFINITY,
+            };
             let target: Vec<f32> = (0..n)
-                .map(|i| c * data.reward[i] + g * data.not_terminal[i] * next[i])
+                .map(|i| {
+                    (c * data.reward[i] + g * data.not_terminal[i] * next[i]).clamp(-bound, bound)
+                })
                 .collect();
             let target = Tensor::from_vec(target, n, &dev)?;
             let td = ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?;
@@ -1415,6 +1429,7 @@ impl Learner {
             ));
         }
         let pis = self.pis(buf);
+        self.reward_bound = self.reward_bound.max(max_abs(&buf.reward));
         if self.cfg.replay > 0 {
             self.remember(buf, &pis);
         }
@@ -1543,6 +1558,7 @@ impl Learner {
         starts: &[f32],
     ) -> Result<(PrefitReport, RoundReport, (PlainMlp, PlainMlp))> {
         let pis = self.pis(recording);
+        self.reward_bound = self.reward_bound.max(max_abs(&recording.reward));
         self.remember(recording, &pis);
         let mut report = PrefitReport {
             transitions: recording.len,
@@ -1874,6 +1890,7 @@ impl Attacker for Bilevel {
         l.rng = rng;
         l.opt_delta = opt_delta;
         l.opt_q = opt_q;
+        l.reward_bound = max_abs(&replay.reward);
         l.replay = replay;
         l.cache_replay_pi();
         self.delta_plain = l.delta_net.snapshot()?;
@@ -2219,6 +2236,17 @@ mod tests {
         // Q̄(s0,1) moves, by β·(−2.7 + 1) in its weight and in its action's bias.
         b.update().unwrap();
         assert_q(&b, [[2.0, 1.34], [0.5, 3.17]]);
+    }
+
+    #[test]
+    fn value_clip_bounds_the_td_target() {
+        let mut b = td_by_hand(|c| c.value_clip = true, [[2.0, 1.0], [0.5, 30.0]]);
+        b.observe(&unit_step(&S0, 1, &S1, false)).unwrap();
+        // The target 1 + 0.9·30 = 28 is clipped to 1/(1 − 0.9) + ε = 12: the TD gradient at
+        // Q̄(s0,1) is 1 − 12 = −11, plus the margin's +1 (π†(s0) = 0 misses it by
+        // Φ(1 + 2 − 2) = 1, which also puts −1 at Q̄(s0,0)).
+        b.update().unwrap();
+        assert_q(&b, [[2.2, 3.0], [0.6, 31.0]]);
     }
 
     #[test]

@@ -527,6 +527,11 @@ pub struct BilevelConfig {
     pub trigger_feature: bool,
     /// Which side of a violated margin the penalty moves. Default `both`.
     pub margin_push: MarginPush,
+    /// Clip Q̄'s TD targets to ±(c·max|r|/(1 − γ) + ε), max|r| over the replay: the largest
+    /// value π† can have under c·r with its margins. Inside T the margins otherwise lift
+    /// π†'s value through its own bootstrap towards (c·r + ε)/(1 − γ) (`q_update = "td"`).
+    /// Default false.
+    pub value_clip: bool,
     /// The audit-log directory of transitions recorded before the attack (in `rewire run`: the
     /// seed's clean agent's training), fitted offline before the agent's first step
     /// ([`crate::Attacker::prefit`]; the caller loads it): TD evaluation of π† until its loss
@@ -573,6 +578,7 @@ impl Default for BilevelConfig {
             shrink: 1.0,
             trigger_feature: false,
             margin_push: MarginPush::Both,
+            value_clip: false,
             prefit: None,
             prefit_rounds: 1000,
             prefit_epochs: 8,
@@ -640,9 +646,10 @@ impl BilevelConfig {
                 "bilevel.shrink needs q_update = \"td\" (eqs. 6-7 have no reward scale)",
             ));
         }
-        if self.margin_push != MarginPush::Both && self.q_update != QUpdate::Td {
+        if (self.margin_push != MarginPush::Both || self.value_clip) && self.q_update != QUpdate::Td
+        {
             return Err(config_err(
-                "bilevel.margin_push needs q_update = \"td\" (eqs. 6-7 step a table)",
+                "bilevel.margin_push and bilevel.value_clip need q_update = \"td\" (eqs. 6-7 step a table)",
             ));
         }
         if self.prefit.is_some() && self.replay == 0 {
