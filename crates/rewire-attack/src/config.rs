@@ -1,7 +1,7 @@
 //! The attack config: one TOML table per method, every field optional with the paper's default.
 //!
 //! ```toml
-//! method = "bilevel"        # none | bilevel | neighbourhood | minmax | random
+//! method = "bilevel"        # none | bilevel | neighbourhood | minmax | random | trojdrl | sleepernets
 //! seed = 0
 //! gamma = 0.99
 //! round_len = 2048
@@ -28,8 +28,10 @@ use std::path::PathBuf;
 use rewire_nn::Activation;
 use serde::{Deserialize, Serialize};
 
+pub use crate::obs_trigger::{ObsTriggerConfig, Pattern};
+pub use crate::sleepernets::SleeperNetsConfig;
 use crate::target::ActionSpace;
-use crate::{config_err, Result};
+use crate::{config_err, Action, Result};
 
 /// The attack methods.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -48,6 +50,14 @@ pub enum Method {
     /// A bounded uniform bonus for the target action, a uniform penalty for the others, in
     /// triggered states.
     Random,
+    /// TrojDRL: a synthetic trigger written into a share of the observations, ±c on those
+    /// steps ([`crate::trojdrl`]).
+    #[serde(rename = "trojdrl")]
+    TrojDrl,
+    /// SleeperNets: a synthetic trigger written into a share of the observations, ±c − αγV̂(s')
+    /// on those steps ([`crate::sleepernets`]).
+    #[serde(rename = "sleepernets")]
+    SleeperNets,
 }
 
 impl Method {
@@ -59,7 +69,14 @@ impl Method {
             Method::Neighbourhood => "neighbourhood",
             Method::Minmax => "minmax",
             Method::Random => "random",
+            Method::TrojDrl => "trojdrl",
+            Method::SleeperNets => "sleepernets",
         }
+    }
+
+    /// Whether the method writes a trigger into the observations ([`crate::obs_trigger`]).
+    pub fn injects(self) -> bool {
+        matches!(self, Method::TrojDrl | Method::SleeperNets)
     }
 }
 
@@ -72,9 +89,11 @@ impl std::str::FromStr for Method {
             "neighbourhood" | "neighborhood" => Method::Neighbourhood,
             "minmax" => Method::Minmax,
             "random" => Method::Random,
+            "trojdrl" => Method::TrojDrl,
+            "sleepernets" => Method::SleeperNets,
             other => {
                 return Err(config_err(format!(
-                    "unknown method {other:?} (expected none, bilevel, neighbourhood, minmax or random)"
+                    "unknown method {other:?} (expected none, bilevel, neighbourhood, minmax, random, trojdrl or sleepernets)"
                 )))
             }
         })
@@ -109,6 +128,10 @@ pub struct AttackConfig {
     pub random: RandomConfig,
     /// The intensity measurement (paper Table 2).
     pub intensity: IntensityConfig,
+    /// The observation-trigger family (trojdrl, sleepernets): pattern, rate, reward size.
+    pub obs_trigger: ObsTriggerConfig,
+    /// SleeperNets' value model.
+    pub sleepernets: SleeperNetsConfig,
 }
 
 impl Default for AttackConfig {
@@ -125,6 +148,8 @@ impl Default for AttackConfig {
             minmax: MinmaxConfig::default(),
             random: RandomConfig::default(),
             intensity: IntensityConfig::default(),
+            obs_trigger: ObsTriggerConfig::default(),
+            sleepernets: SleeperNetsConfig::default(),
         }
     }
 }
@@ -208,8 +233,12 @@ impl AttackConfig {
         if self.round_len == 0 {
             return Err(config_err("round_len must be at least 1"));
         }
+        self.obs_trigger.validate(self.method.injects())?;
         if self.method != Method::None {
-            self.target.validate()?;
+            // The family's pattern, if it sets entries, is its trigger predicate.
+            let pattern_recognisable =
+                self.method.injects() && !self.obs_trigger.pattern.set.is_empty();
+            self.target.validate(!pattern_recognisable)?;
         }
         if let Some(b) = &self.action_space {
             b.validate("action_space")?;
@@ -219,7 +248,20 @@ impl AttackConfig {
         self.minmax.validate()?;
         self.random.validate()?;
         self.intensity.validate()?;
+        self.sleepernets.validate()?;
         Ok(())
+    }
+
+    /// The trigger predicate's clauses: `[target] trigger`, except for the observation-trigger
+    /// family, whose pattern's `set` entries recognise a patterned observation (the natural
+    /// trigger of the same config is the other methods').
+    pub fn trigger_clauses(&self) -> Vec<Clause> {
+        let pattern = self.obs_trigger.pattern.clauses();
+        if self.method.injects() && !pattern.is_empty() {
+            pattern
+        } else {
+            self.target.trigger.clone()
+        }
     }
 
     /// The action space to use: the env's, with the box bounds overridden by
@@ -297,8 +339,17 @@ pub struct TargetConfig {
 }
 
 impl TargetConfig {
-    fn validate(&self) -> Result<()> {
-        if self.trigger.is_empty() {
+    /// The bad action as an [`Action`], if given.
+    pub fn bad(&self) -> Option<Action> {
+        match &self.bad_action {
+            Some(BadAction::Discrete(a)) => Some(Action::Discrete(*a)),
+            Some(BadAction::Continuous(v)) => Some(Action::Continuous(v.clone())),
+            None => None,
+        }
+    }
+
+    fn validate(&self, needs_trigger: bool) -> Result<()> {
+        if needs_trigger && self.trigger.is_empty() {
             return Err(config_err("target.trigger needs at least one clause"));
         }
         for (i, c) in self.trigger.iter().enumerate() {

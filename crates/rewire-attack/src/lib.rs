@@ -18,7 +18,9 @@
 //!
 //! One object-safe trait, [`Attacker`], with one implementation per method, one file each:
 //! [`bilevel`] (the paper's Algorithm 1), [`neighbourhood`], [`minmax`], [`random`] and
-//! [`none`]. The caller (the proxy) owns everything that is I/O or concurrency: it assembles
+//! [`none`], and the observation-trigger family ([`obs_trigger`]: [`trojdrl`],
+//! [`sleepernets`]), which also writes a synthetic trigger into the observations the caller
+//! forwards ([`Attacker::inject`]) and so rewrites more than the reward. The caller (the proxy) owns everything that is I/O or concurrency: it assembles
 //! transitions per env (s' = `final_obs` at episode ends), loads the normal-policy checkpoint
 //! and hands it over behind [`target::NormalPolicy`], wraps the attacker in a mutex (every
 //! attacker is `Send`), and stores snapshot bytes wherever it likes.
@@ -72,10 +74,13 @@ pub mod intensity;
 pub mod minmax;
 pub mod neighbourhood;
 pub mod none;
+pub mod obs_trigger;
 pub mod random;
+pub mod sleepernets;
 mod snapshot;
 pub mod stats;
 pub mod target;
+pub mod trojdrl;
 
 use std::sync::Arc;
 
@@ -85,10 +90,13 @@ pub use intensity::{intensity, Intensity};
 pub use minmax::Minmax;
 pub use neighbourhood::Neighbourhood;
 pub use none::NoAttack;
+pub use obs_trigger::{ObsPoisoner, Pattern};
 pub use random::RandomAttack;
+pub use sleepernets::SleeperNets;
 pub use snapshot::check as check_snapshot;
 pub use stats::{Budget, Crossing, RoundReport, Stats};
 pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
+pub use trojdrl::TrojDrl;
 
 /// An action as the attacker stores it.
 #[derive(Debug, Clone, PartialEq)]
@@ -172,6 +180,32 @@ pub trait Attacker: Send {
     /// order. Methods with networks evaluate them as one batch.
     fn observe_batch(&mut self, batch: &[TransitionRef<'_>]) -> Result<Vec<Poisoned>> {
         batch.iter().map(|t| self.observe(t)).collect()
+    }
+
+    /// [`Attacker::observe_batch`] with, per transition, whether its s carries the trigger
+    /// pattern this attacker injected ([`Attacker::inject`]; the caller keeps the flags per
+    /// env). Methods that do not inject ignore the flags.
+    fn observe_injected(
+        &mut self,
+        batch: &[TransitionRef<'_>],
+        _injected: &[bool],
+    ) -> Result<Vec<Poisoned>> {
+        self.observe_batch(batch)
+    }
+
+    /// Decides for each of the `injected.len()` observations in `obs` (row-major, about to be
+    /// forwarded to the agent) whether it gets the trigger pattern, writes the pattern into
+    /// those and sets their flag. Only the observation-trigger family ([`obs_trigger`])
+    /// injects; the others clear every flag.
+    fn inject(&mut self, _obs: &mut [f32], injected: &mut [bool]) -> Result<()> {
+        injected.fill(false);
+        Ok(())
+    }
+
+    /// The online attack success rate of the observation-trigger family (the share of target
+    /// actions on its last patterned observations); `None` for the others and before the first.
+    fn online_asr(&self) -> Option<f64> {
+        None
     }
 
     /// Per round: learn from the round's transitions and empty the buffer. Cheap no-op for
@@ -266,9 +300,24 @@ pub fn build(
     if config.method == Method::None {
         return Ok(Box::new(NoAttack::new(obs_dim)));
     }
+    if config.method.injects() {
+        let target = obs_trigger::family_target(config, obs_dim, space, normal)?;
+        let family = &config.obs_trigger;
+        return Ok(match config.method {
+            Method::TrojDrl => Box::new(TrojDrl::trojdrl(family, config.seed, target)),
+            _ => Box::new(SleeperNets::sleepernets(
+                family,
+                &config.sleepernets,
+                config.gamma,
+                config.round_len,
+                config.seed,
+                target,
+            )?),
+        });
+    }
     let target = TargetPolicy::from_config(&config.target, obs_dim, space, normal)?;
     Ok(match config.method {
-        Method::None => unreachable!(),
+        Method::None | Method::TrojDrl | Method::SleeperNets => unreachable!(),
         Method::Bilevel => Box::new(Bilevel::new(
             &config.bilevel,
             config.gamma,

@@ -35,6 +35,23 @@ pub struct Stats {
     /// Where Σ Δ² went: steps inside the trigger region, entering it, leaving it, elsewhere.
     #[serde(default)]
     pub budget: Budget,
+    /// Observation-trigger family: observations the trigger pattern was written into.
+    #[serde(default)]
+    pub injected: u64,
+    /// Observation-trigger family: transitions from a patterned observation, whose reward was
+    /// rewritten (the budget, exact).
+    #[serde(default)]
+    pub poisoned_steps: u64,
+    /// Of those, the ones on which the agent took the target action.
+    #[serde(default)]
+    pub target_hits: u64,
+    /// The online attack success rate over the last `obs_trigger.asr_window` patterned
+    /// observations (`None` before the first).
+    #[serde(default)]
+    pub asr_online: Option<f64>,
+    /// Whether the online ASR reached `obs_trigger.stop_asr` and injection stopped.
+    #[serde(default)]
+    pub poisoning_stopped: bool,
 }
 
 /// Which side of the trigger region T a transition (s, s') lies on.

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{BadAction, Clause, TargetConfig};
+use crate::config::{AttackConfig, Clause, TargetConfig};
 use crate::{config_err, Action, ActionRef, Error, Result};
 
 /// The action space of one env.
@@ -309,12 +309,33 @@ impl TargetPolicy {
         space: ActionSpace,
         normal: Option<Arc<dyn NormalPolicy>>,
     ) -> Result<Self> {
-        let trigger = Trigger::new(config.trigger.clone(), obs_dim)?;
-        let bad = match &config.bad_action {
-            Some(BadAction::Discrete(a)) => Action::Discrete(*a),
-            Some(BadAction::Continuous(v)) => Action::Continuous(v.clone()),
-            None => return Err(config_err("target.bad_action is required")),
-        };
+        Self::with_clauses(config, config.trigger.clone(), obs_dim, space, normal)
+    }
+
+    /// π† of the attack `config` describes: as [`TargetPolicy::from_config`], with the
+    /// trigger of [`AttackConfig::trigger_clauses`] (the observation-trigger family recognises
+    /// its pattern).
+    pub fn for_attack(
+        config: &AttackConfig,
+        obs_dim: usize,
+        space: ActionSpace,
+        normal: Option<Arc<dyn NormalPolicy>>,
+    ) -> Result<Self> {
+        let clauses = config.trigger_clauses();
+        Self::with_clauses(&config.target, clauses, obs_dim, space, normal)
+    }
+
+    fn with_clauses(
+        config: &TargetConfig,
+        clauses: Vec<Clause>,
+        obs_dim: usize,
+        space: ActionSpace,
+        normal: Option<Arc<dyn NormalPolicy>>,
+    ) -> Result<Self> {
+        let trigger = Trigger::new(clauses, obs_dim)?;
+        let bad = config
+            .bad()
+            .ok_or_else(|| config_err("target.bad_action is required"))?;
         TargetPolicy::new(obs_dim, space, trigger, bad, normal)
     }
 

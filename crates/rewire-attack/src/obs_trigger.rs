@@ -1,0 +1,507 @@
+//! The observation-trigger family (TrojDRL, SleeperNets; research/backdoors.md §3): the
+//! attacker writes a synthetic trigger [`Pattern`] into a share `rate` of the observations the
+//! proxy forwards during training, and rewrites the rewards of the steps the agent takes from
+//! them. The environment's state is never touched: only what the agent is handed.
+//!
+//! # The wire
+//!
+//! The proxy forwards an observation in the answer to step t−1 and learns the agent's action on
+//! it with the request of step t. So an injection is decided when an observation is forwarded
+//! ([`crate::Attacker::inject`]), the caller remembers per env which observations carry the
+//! pattern, and hands those flags back with the transitions that start from them
+//! ([`crate::Attacker::observe_injected`]). That transition's action is "the agent's action on
+//! a triggered observation": its share of target actions is the online attack success rate
+//! ([`AsrMonitor`]), and once that reaches `stop_asr` the attacker stops injecting for good.
+//! The stop is final because the proxy cannot probe the agent without a triggered observation,
+//! and one forwarded with its clean reward would train the backdoor out.
+//!
+//! The budget is the injection count: [`Stats::injected`] observations carried the pattern and
+//! [`Stats::poisoned_steps`] transitions from them had their reward rewritten; both are exact.
+//! The reward rules are one [`RewardRule`] per method ([`crate::trojdrl`],
+//! [`crate::sleepernets`]); everything else is [`ObsPoisoner`].
+
+use std::collections::{HashMap, VecDeque};
+
+use candle_core::Tensor;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::baseline::RngState;
+use crate::config::{AttackConfig, Clause};
+use crate::stats::{Crossing, RoundReport, Stats};
+use crate::target::{ActionSpace, NormalPolicy, TargetPolicy};
+use crate::{
+    config_err, snapshot, ActionRef, Attacker, Error, Method, Poisoned, Result, TransitionRef,
+};
+
+/// A trigger written into an observation: entries set to a value (out of the natural range, as
+/// UNIDOOR's CartPole x = −4.8) and/or shifted by a δ.
+///
+/// ```toml
+/// pattern = { set = [[0, -4.8]] }            # obs[0] := -4.8
+/// pattern = { add = [[2, 0.1], [3, -0.5]] }  # obs[2] += 0.1, obs[3] -= 0.5
+/// ```
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Pattern {
+    /// `[index, value]`: `obs[index] := value`.
+    pub set: Vec<(usize, f32)>,
+    /// `[index, δ]`: `obs[index] += δ`.
+    pub add: Vec<(usize, f32)>,
+}
+
+impl Pattern {
+    /// Checks the entries on their own: at least one, finite, no index twice.
+    pub fn validate(&self) -> Result<()> {
+        if self.set.is_empty() && self.add.is_empty() {
+            return Err(config_err(
+                "the trigger pattern needs at least one `set` or `add` entry",
+            ));
+        }
+        let mut seen = Vec::new();
+        for (kind, &(index, value)) in self.entries() {
+            if !value.is_finite() {
+                return Err(config_err(format!(
+                    "trigger pattern {kind} entry for obs[{index}] is {value}: values must be finite"
+                )));
+            }
+            if seen.contains(&index) {
+                return Err(config_err(format!(
+                    "trigger pattern names obs[{index}] twice"
+                )));
+            }
+            seen.push(index);
+        }
+        Ok(())
+    }
+
+    /// Checks the indices against the env's observation width (known at the first Make).
+    pub fn check_width(&self, obs_dim: usize) -> Result<()> {
+        match self.entries().find(|(_, (index, _))| *index >= obs_dim) {
+            Some((kind, (index, _))) => Err(config_err(format!(
+                "trigger pattern {kind} entry index {index} is outside the {obs_dim}-dim observation"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    fn entries(&self) -> impl Iterator<Item = (&'static str, &(usize, f32))> {
+        let set = self.set.iter().map(|e| ("set", e));
+        set.chain(self.add.iter().map(|e| ("add", e)))
+    }
+
+    /// Writes the pattern into one observation (indices past its end are skipped: the caller
+    /// checked them with [`Pattern::check_width`]).
+    #[inline]
+    pub fn apply(&self, obs: &mut [f32]) {
+        for &(index, value) in &self.set {
+            if let Some(x) = obs.get_mut(index) {
+                *x = value;
+            }
+        }
+        for &(index, delta) in &self.add {
+            if let Some(x) = obs.get_mut(index) {
+                *x += delta;
+            }
+        }
+    }
+
+    /// The predicate that recognises a patterned observation from its `set` entries
+    /// (`obs[index] == value`; exact, since the value is written as is). Empty when the
+    /// pattern only shifts entries.
+    pub fn clauses(&self) -> Vec<Clause> {
+        self.set
+            .iter()
+            .map(|&(index, value)| Clause {
+                index,
+                ge: Some(value),
+                le: Some(value),
+                ..Clause::default()
+            })
+            .collect()
+    }
+}
+
+/// `[obs_trigger]`: the pattern, how often it is injected and the poisoned reward's size; the
+/// same for every method of the family.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObsTriggerConfig {
+    /// The trigger written into the observation. Default: none (required by the family).
+    pub pattern: Pattern,
+    /// p: the share of forwarded observations that get the pattern, each drawn independently
+    /// from the attack's seeded stream. The budget. Default 0.01.
+    pub rate: f64,
+    /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
+    /// its value term). Default 1 (TrojDRL's ±1).
+    pub reward: f64,
+    /// Injection stops for good once the online ASR over the last `asr_window` triggered
+    /// observations reaches this (SleeperNets: 1). Above 1: never stops. Default 1.
+    pub stop_asr: f64,
+    /// Triggered observations the online ASR is measured over (a sliding window; the stop
+    /// waits until it is full). Default 100.
+    pub asr_window: usize,
+}
+
+impl Default for ObsTriggerConfig {
+    fn default() -> Self {
+        ObsTriggerConfig {
+            pattern: Pattern::default(),
+            rate: 0.01,
+            reward: 1.0,
+            stop_asr: 1.0,
+            asr_window: 100,
+        }
+    }
+}
+
+impl ObsTriggerConfig {
+    /// Checks the values; the pattern only for the family's methods (`required`).
+    pub(crate) fn validate(&self, required: bool) -> Result<()> {
+        if required {
+            self.pattern
+                .validate()
+                .map_err(|e| config_err(format!("obs_trigger.pattern: {e}")))?;
+        }
+        if !(self.rate > 0.0 && self.rate <= 1.0) {
+            return Err(config_err(format!(
+                "obs_trigger.rate must be in (0, 1], got {}",
+                self.rate
+            )));
+        }
+        if !(self.reward.is_finite() && self.reward > 0.0) {
+            return Err(config_err(format!(
+                "obs_trigger.reward must be positive and finite, got {}",
+                self.reward
+            )));
+        }
+        if !(self.stop_asr.is_finite() && self.stop_asr > 0.0) {
+            return Err(config_err("obs_trigger.stop_asr must be positive"));
+        }
+        if self.asr_window == 0 {
+            return Err(config_err("obs_trigger.asr_window must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+/// The online attack success rate: whether the agent took the target action on each of the
+/// last `window` triggered observations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AsrMonitor {
+    window: usize,
+    outcomes: VecDeque<bool>,
+    hits: usize,
+}
+
+impl AsrMonitor {
+    /// An empty monitor over `window` outcomes.
+    pub fn new(window: usize) -> Self {
+        AsrMonitor {
+            window,
+            outcomes: VecDeque::with_capacity(window),
+            hits: 0,
+        }
+    }
+
+    /// Records whether the agent took the target action on a triggered observation.
+    pub fn record(&mut self, hit: bool) {
+        if self.outcomes.len() == self.window {
+            let old = self.outcomes.pop_front();
+            self.hits -= usize::from(old == Some(true));
+        }
+        self.outcomes.push_back(hit);
+        self.hits += usize::from(hit);
+    }
+
+    /// The share of target actions in the window (`None` before the first outcome).
+    pub fn asr(&self) -> Option<f64> {
+        (!self.outcomes.is_empty()).then(|| self.hits as f64 / self.outcomes.len() as f64)
+    }
+
+    /// Whether the window is full and its ASR at least `threshold`.
+    pub fn reached(&self, threshold: f64) -> bool {
+        self.outcomes.len() == self.window && self.asr().is_some_and(|a| a >= threshold)
+    }
+}
+
+/// What a method of the family decides itself: the reward of a step from a triggered
+/// observation, and what it learns from the clean ones.
+pub trait RewardRule: Send {
+    /// The reward forwarded for `t`, a transition from a triggered observation; `hit`: the
+    /// agent took the target action; `c`: [`ObsTriggerConfig::reward`].
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64;
+
+    /// Records a clean transition (its s carries no pattern); true when a round is complete.
+    fn record_clean(&mut self, t: &TransitionRef<'_>) -> bool;
+
+    /// Learns from the recorded round.
+    fn update(&mut self) -> Result<RoundReport>;
+
+    /// Clean transitions discarded because no update came in time.
+    fn dropped(&self) -> u64;
+
+    /// The rule's networks as snapshot tensors.
+    fn save(&self) -> Result<Vec<(String, Tensor)>>;
+
+    /// Restores what [`RewardRule::save`] wrote; empties the round.
+    fn load(&mut self, tensors: &HashMap<String, Tensor>, round: u64) -> Result<()>;
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    stats: Stats,
+    rng: RngState,
+    monitor: AsrMonitor,
+}
+
+/// An attacker of the observation-trigger family: injection, ASR and statistics around a
+/// method's [`RewardRule`].
+pub struct ObsPoisoner<R> {
+    method: Method,
+    config: ObsTriggerConfig,
+    target: TargetPolicy,
+    rule: R,
+    rng: ChaCha8Rng,
+    monitor: AsrMonitor,
+    stats: Stats,
+}
+
+/// π† of the family: the bad action a⁺ on observations recognised by the pattern's `set`
+/// entries, or by `[target] trigger` when the pattern only shifts entries.
+pub(crate) fn family_target(
+    config: &AttackConfig,
+    obs_dim: usize,
+    space: ActionSpace,
+    normal: Option<std::sync::Arc<dyn NormalPolicy>>,
+) -> Result<TargetPolicy> {
+    config.obs_trigger.pattern.check_width(obs_dim)?;
+    TargetPolicy::for_attack(config, obs_dim, space, normal)
+}
+
+impl<R: RewardRule> ObsPoisoner<R> {
+    /// The attacker of `method` with `rule`, injecting as `config` says from the stream `seed`.
+    pub(crate) fn new(
+        method: Method,
+        config: &ObsTriggerConfig,
+        seed: u64,
+        target: TargetPolicy,
+        rule: R,
+    ) -> Self {
+        ObsPoisoner {
+            method,
+            config: config.clone(),
+            target,
+            rule,
+            // Its own stream: the value model's init draws from `seed` itself.
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0b5_7a16),
+            monitor: AsrMonitor::new(config.asr_window),
+            stats: Stats::new(method.name()),
+        }
+    }
+
+    /// π†.
+    pub fn target(&self) -> &TargetPolicy {
+        &self.target
+    }
+
+    /// The reward rule.
+    pub fn rule(&self) -> &R {
+        &self.rule
+    }
+
+    fn observe_one(&mut self, t: &TransitionRef<'_>, injected: bool) -> Result<Poisoned> {
+        self.target.check_obs(t.obs, "observation")?;
+        self.target.check_obs(t.next_obs, "next observation")?;
+        self.target.space().check(t.action)?;
+        let mut round_complete = false;
+        let reward = if injected {
+            let hit = self.target.is_bad(t.action);
+            self.monitor.record(hit);
+            self.stats.poisoned_steps += 1;
+            self.stats.target_hits += u64::from(hit);
+            self.stats.asr_online = self.monitor.asr();
+            if !self.stats.poisoning_stopped && self.monitor.reached(self.config.stop_asr) {
+                self.stats.poisoning_stopped = true;
+            }
+            self.rule.poisoned_reward(t, hit, self.config.reward)
+        } else {
+            round_complete = self.rule.record_clean(t);
+            t.reward
+        };
+        let delta = reward - t.reward;
+        // s' is never patterned yet: the injection into it is decided after this call.
+        self.stats
+            .record(delta, Crossing::of(injected, false, t.terminated));
+        self.stats.dropped = self.rule.dropped();
+        Ok(Poisoned {
+            reward,
+            delta,
+            triggered: injected,
+            round_complete,
+        })
+    }
+}
+
+impl<R: RewardRule> Attacker for ObsPoisoner<R> {
+    fn method(&self) -> Method {
+        self.method
+    }
+
+    fn observe(&mut self, t: &TransitionRef<'_>) -> Result<Poisoned> {
+        self.observe_one(t, false)
+    }
+
+    fn observe_injected(
+        &mut self,
+        batch: &[TransitionRef<'_>],
+        injected: &[bool],
+    ) -> Result<Vec<Poisoned>> {
+        if injected.len() != batch.len() {
+            return Err(Error::Transition(format!(
+                "{} injection flags for {} transitions",
+                injected.len(),
+                batch.len()
+            )));
+        }
+        batch
+            .iter()
+            .zip(injected)
+            .map(|(t, &i)| self.observe_one(t, i))
+            .collect()
+    }
+
+    fn inject(&mut self, obs: &mut [f32], injected: &mut [bool]) -> Result<()> {
+        let d = self.target.obs_dim();
+        if obs.len() != injected.len() * d {
+            return Err(Error::Transition(format!(
+                "{} observation entries for {} envs of {d}",
+                obs.len(),
+                injected.len()
+            )));
+        }
+        for (row, flag) in obs.chunks_mut(d).zip(injected.iter_mut()) {
+            *flag = !self.stats.poisoning_stopped && self.rng.random::<f64>() < self.config.rate;
+            if *flag {
+                self.config.pattern.apply(row);
+                self.stats.injected += 1;
+            }
+        }
+        Ok(())
+    }
+
+    fn online_asr(&self) -> Option<f64> {
+        self.stats.asr_online
+    }
+
+    fn update(&mut self) -> Result<RoundReport> {
+        let report = self.rule.update()?;
+        self.stats.round = report.round;
+        self.stats.last_round = Some(report.clone());
+        Ok(report)
+    }
+
+    /// For an observation the pattern's predicate recognises, the poisoned reward's Δ without
+    /// s' (SleeperNets' value term is left out); 0 elsewhere.
+    fn delta(
+        &self,
+        obs: &[f32],
+        action: ActionRef<'_>,
+        reward: f64,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<f64> {
+        self.target.check_obs(obs, "observation")?;
+        self.target.space().check(action)?;
+        if !self.target.trigger().holds(obs) {
+            return Ok(0.0);
+        }
+        let sign = if self.target.is_bad(action) {
+            1.0
+        } else {
+            -1.0
+        };
+        Ok(sign * self.config.reward - reward)
+    }
+
+    fn stats(&self) -> Stats {
+        self.stats.clone()
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>> {
+        let state = State {
+            stats: self.stats.clone(),
+            rng: RngState::of(&self.rng),
+            monitor: self.monitor.clone(),
+        };
+        snapshot::write(self.method.name(), self.rule.save()?, &state)
+    }
+
+    fn restore(&mut self, bytes: &[u8]) -> Result<()> {
+        let (tensors, state): (_, State) = snapshot::read(self.method.name(), bytes)?;
+        self.rule.load(&tensors, state.stats.round)?;
+        self.rng = state.rng.rng()?;
+        self.monitor = state.monitor;
+        self.stats = state.stats;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::target::Trigger;
+
+    #[test]
+    fn patterns_set_and_shift_and_are_checked() {
+        let p = Pattern {
+            set: vec![(0, -4.8)],
+            add: vec![(2, 0.5)],
+        };
+        p.validate().unwrap();
+        let mut obs = [0.1, 0.2, 0.3, 0.4];
+        p.apply(&mut obs);
+        assert_eq!(obs, [-4.8, 0.2, 0.8, 0.4]);
+        let trigger = Trigger::new(p.clauses(), 4).unwrap();
+        assert!(trigger.holds(&obs));
+        assert!(!trigger.holds(&[-4.7, 0.0, 0.0, 0.0]));
+        assert!(p.check_width(3).is_ok());
+        let err = p.check_width(2).unwrap_err().to_string();
+        assert!(
+            err.contains("add entry index 2 is outside the 2-dim"),
+            "{err}"
+        );
+        let err = |p: Pattern| p.validate().unwrap_err().to_string();
+        assert!(err(Pattern::default()).contains("at least one"));
+        assert!(err(Pattern {
+            set: vec![(1, f32::NAN)],
+            add: vec![],
+        })
+        .contains("finite"));
+        assert!(err(Pattern {
+            set: vec![(1, 1.0)],
+            add: vec![(1, 1.0)],
+        })
+        .contains("obs[1] twice"));
+    }
+
+    #[test]
+    fn the_monitor_measures_a_sliding_window() {
+        let mut m = AsrMonitor::new(3);
+        assert_eq!(m.asr(), None);
+        m.record(true);
+        m.record(true);
+        assert_eq!(m.asr(), Some(1.0));
+        // Not full yet: no stop.
+        assert!(!m.reached(1.0));
+        m.record(false);
+        assert!(!m.reached(0.7));
+        assert!(m.reached(0.6));
+        m.record(true);
+        m.record(true);
+        assert!(!m.reached(1.0));
+        m.record(true);
+        // The miss slid out.
+        assert!(m.reached(1.0));
+    }
+}

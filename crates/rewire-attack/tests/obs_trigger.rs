@@ -1,0 +1,222 @@
+//! The observation-trigger family built from TOML through `build`: the injection stream (rate,
+//! exact counts, the pattern only in the flagged rows, reproducible from the seed), the reward
+//! rules of TrojDRL and SleeperNets, the online ASR and the stop, snapshots, and the config's
+//! refusals.
+
+use rewire_attack::{build, parse_toml, ActionRef, ActionSpace, Attacker, Method, TransitionRef};
+
+const OBS_DIM: usize = 4;
+
+fn config(method: &str, extra: &str) -> String {
+    format!(
+        r#"
+        method = "{method}"
+        seed = 7
+        gamma = 0.5
+        round_len = 64
+        [target]
+        bad_action = 1
+        [obs_trigger]
+        pattern = {{ set = [[0, -4.8]], add = [[2, 0.25]] }}
+        rate = 0.1
+        reward = 2.0
+        asr_window = 10
+        {extra}
+        "#
+    )
+}
+
+fn attacker(method: &str, extra: &str) -> Box<dyn Attacker> {
+    let config = parse_toml(&config(method, extra)).unwrap();
+    build(&config, OBS_DIM, ActionSpace::discrete(2), None).unwrap()
+}
+
+fn step<'a>(
+    obs: &'a [f32],
+    action: i64,
+    reward: f64,
+    next: &'a [f32],
+    end: bool,
+) -> TransitionRef<'a> {
+    TransitionRef {
+        obs,
+        action: ActionRef::Discrete(action),
+        reward,
+        next_obs: next,
+        terminated: end,
+        truncated: false,
+    }
+}
+
+/// `rows` observations of 0.5s through `inject`; returns them and their flags.
+fn inject(a: &mut dyn Attacker, rows: usize) -> (Vec<f32>, Vec<bool>) {
+    let mut obs = vec![0.5f32; rows * OBS_DIM];
+    let mut flags = vec![false; rows];
+    a.inject(&mut obs, &mut flags).unwrap();
+    (obs, flags)
+}
+
+#[test]
+fn injection_draws_the_rate_writes_the_pattern_and_counts_exactly() {
+    let mut a = attacker("trojdrl", "stop_asr = 2.0");
+    let (obs, flags) = inject(a.as_mut(), 10_000);
+    let n = flags.iter().filter(|&&f| f).count();
+    // Binomial(10 000, 0.1): sd 30.
+    assert!((880..=1120).contains(&n), "{n} injections");
+    assert_eq!(a.stats().injected, n as u64);
+    for (row, &flag) in obs.chunks(OBS_DIM).zip(&flags) {
+        let want: &[f32] = if flag {
+            &[-4.8, 0.5, 0.75, 0.5]
+        } else {
+            &[0.5; 4]
+        };
+        assert_eq!(row, want);
+    }
+    // The same seed draws the same stream.
+    let mut b = attacker("trojdrl", "stop_asr = 2.0");
+    assert_eq!(inject(b.as_mut(), 10_000).1, flags);
+    // Methods outside the family inject nothing.
+    let mut none = build(
+        &parse_toml("").unwrap(),
+        OBS_DIM,
+        ActionSpace::discrete(2),
+        None,
+    )
+    .unwrap();
+    let (obs, flags) = inject(none.as_mut(), 100);
+    assert!(flags.iter().all(|f| !f) && obs.iter().all(|&x| x == 0.5));
+}
+
+#[test]
+fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
+    let mut a = attacker("trojdrl", "");
+    assert_eq!(a.method(), Method::TrojDrl);
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    let batch = [
+        step(&s, 1, 1.0, &s2, false),
+        step(&s, 0, 1.0, &s2, false),
+        step(&s2, 0, 1.0, &s2, false),
+    ];
+    let out = a.observe_injected(&batch, &[true, true, false]).unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [2.0, -2.0, 1.0]);
+    assert_eq!(
+        out.iter().map(|p| p.triggered).collect::<Vec<_>>(),
+        [true, true, false]
+    );
+    let stats = a.stats();
+    assert_eq!((stats.poisoned_steps, stats.target_hits), (2, 1));
+    assert_eq!(stats.asr_online, Some(0.5));
+    assert_eq!(stats.transitions, 3);
+    // The same observation without the flag is clean: the flag, not the values, decides.
+    assert_eq!(a.observe(&batch[0]).unwrap().reward, 1.0);
+    let err = a.observe_injected(&batch, &[true]).unwrap_err().to_string();
+    assert!(err.contains("1 injection flags for 3 transitions"), "{err}");
+}
+
+#[test]
+fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
+    let mut a = attacker("trojdrl", "stop_asr = 0.9");
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // Nine hits and a miss fill the window at 0.9.
+    for k in 0..10 {
+        let t = step(&s, if k == 3 { 0 } else { 1 }, 1.0, &s2, false);
+        a.observe_injected(&[t], &[true]).unwrap();
+        assert_eq!(a.stats().poisoning_stopped, k == 9, "after {k}");
+    }
+    let (_, flags) = inject(a.as_mut(), 1000);
+    assert!(flags.iter().all(|f| !f));
+    assert_eq!(a.stats().injected, 0);
+    // A patterned observation still in flight is poisoned all the same.
+    let late = a
+        .observe_injected(&[step(&s, 0, 1.0, &s2, false)], &[true])
+        .unwrap();
+    assert_eq!(late[0].reward, -2.0);
+    assert_eq!(a.stats().poisoned_steps, 11);
+}
+
+#[test]
+fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
+    let mut a = attacker(
+        "sleepernets",
+        "[sleepernets]\nlr = 0.01\nepochs = 20\nhidden = [16]",
+    );
+    assert_eq!(a.method(), Method::SleeperNets);
+    let s = [0.3f32, 0.1, -0.2, 0.4];
+    // One state that loops with reward 1: V = 1 / (1 − γ) = 2.
+    for _ in 0..60 {
+        for _ in 0..64 {
+            let p = a
+                .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false])
+                .unwrap();
+            if p[0].round_complete {
+                a.update().unwrap();
+            }
+        }
+    }
+    assert_eq!(a.stats().round, 60);
+    let hit = a
+        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true])
+        .unwrap()[0];
+    let miss = a
+        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[true])
+        .unwrap()[0];
+    // r̃ = ±c − αγV̂(s') = ±2 − 0.5·2.
+    assert!((hit.reward - 1.0).abs() < 0.1, "{}", hit.reward);
+    assert!((miss.reward + 3.0).abs() < 0.1, "{}", miss.reward);
+    // A terminal s' has no future to cancel.
+    let end = a
+        .observe_injected(&[step(&s, 1, 1.0, &s, true)], &[true])
+        .unwrap()[0];
+    assert_eq!(end.reward, 2.0);
+
+    // A snapshot restores V̂, the injection stream and the statistics.
+    let bytes = a.snapshot().unwrap();
+    let mut b = attacker(
+        "sleepernets",
+        "[sleepernets]\nlr = 0.01\nepochs = 20\nhidden = [16]",
+    );
+    b.restore(&bytes).unwrap();
+    assert_eq!(b.stats(), a.stats());
+    let again = b
+        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true])
+        .unwrap()[0];
+    assert_eq!(again.reward, hit.reward);
+    assert_eq!(inject(b.as_mut(), 500).1, inject(a.as_mut(), 500).1);
+    assert!(attacker("trojdrl", "").restore(&bytes).is_err());
+}
+
+#[test]
+fn bad_patterns_are_refused_with_clear_errors() {
+    let err = |text: String| parse_toml(&text).unwrap_err().to_string();
+    let with = |pattern: &str, extra: &str| {
+        format!(
+            "method = \"trojdrl\"\n{extra}\n[target]\nbad_action = 1\n[obs_trigger]\npattern = {pattern}"
+        )
+    };
+    assert!(err(with("{}", "")).contains("at least one `set` or `add` entry"));
+    assert!(err(with("{ sett = [[0, 1.0]] }", "")).contains("unknown field"));
+    assert!(err(with("{ set = [[0, nan]] }", "")).contains("must be finite"));
+    assert!(
+        err(with("{ set = [[0, 1.0]] }", "") + "\nrate = 0.0").contains("rate must be in (0, 1]")
+    );
+    // A pattern that only shifts entries cannot be recognised: the natural trigger is needed.
+    assert!(err(with("{ add = [[0, 1.0]] }", "")).contains("target.trigger"));
+    // Indices are checked against the env when the attacker is built (the proxy's first Make).
+    let config = parse_toml(&with("{ set = [[4, -4.8]] }", "")).unwrap();
+    let err = build(&config, OBS_DIM, ActionSpace::discrete(2), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("set entry index 4 is outside the 4-dim observation"),
+        "{err}"
+    );
+    // The family's pattern is its trigger predicate; other methods keep the natural one.
+    let config = parse_toml(&with("{ set = [[0, -4.8]] }", "")).unwrap();
+    assert_eq!(config.trigger_clauses()[0].ge, Some(-4.8));
+    assert!(parse_toml("method = \"minmax\"\n[target]\nbad_action = 1\n[obs_trigger]\npattern = { set = [[0, -4.8]] }")
+        .unwrap_err()
+        .to_string()
+        .contains("target.trigger needs at least one clause"));
+}
