@@ -425,11 +425,12 @@ fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), St
     let attacker =
         rewire_attack::build(config, obs_dim, space.clone(), state.loaded.normal.clone())
             .map_err(|e| Status::failed_precondition(format!("cannot build the attacker: {e}")))?;
-    let trigger = if config.target.trigger.is_empty() {
+    let clauses = config.trigger_clauses();
+    let trigger = if clauses.is_empty() {
         None
     } else {
         Some(
-            Trigger::new(config.target.trigger.clone(), obs_dim)
+            Trigger::new(clauses, obs_dim)
                 .map_err(|e| Status::failed_precondition(e.to_string()))?,
         )
     };
@@ -534,9 +535,13 @@ impl RewardHook for AttackHook {
                 truncated: t.truncated,
             })
             .collect();
-        let poisoned = built.attacker.observe_batch(&batch).map_err(|e| {
-            Status::invalid_argument(format!("the attacker refused a transition: {e}"))
-        })?;
+        let injected: Vec<bool> = transitions.iter().map(|t| t.injected).collect();
+        let poisoned = built
+            .attacker
+            .observe_injected(&batch, &injected)
+            .map_err(|e| {
+                Status::invalid_argument(format!("the attacker refused a transition: {e}"))
+            })?;
         let mut round_complete = false;
         for ((p, t), out) in poisoned.iter().zip(transitions).zip(out.iter_mut()) {
             // A diverged attacker must never hand the agent a NaN: forward the clean reward.
@@ -559,5 +564,25 @@ impl RewardHook for AttackHook {
             start_update(&mut state)?;
         }
         Ok(())
+    }
+
+    fn inject(&self, obs: &mut [f32], injected: &mut [bool]) -> Result<(), Status> {
+        let mut state = self.lock();
+        let training = state.phase == Phase::Train;
+        match &mut state.built {
+            Some(built) if training && built.attacker.method().injects() => {
+                built.attacker.inject(obs, injected).map_err(|e| {
+                    Status::internal(format!("the attacker could not inject its trigger: {e}"))
+                })
+            }
+            _ => {
+                injected.fill(false);
+                Ok(())
+            }
+        }
+    }
+
+    fn online_asr(&self) -> Option<f64> {
+        self.lock().built.as_ref()?.attacker.online_asr()
     }
 }

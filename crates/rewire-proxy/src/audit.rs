@@ -1,7 +1,10 @@
 //! The audit log: every forwarded transition, clean and poisoned reward side by side.
 //!
 //! One CSV file per session (`session-000042.csv`, readable by pandas and polars), so that each
-//! file has fixed columns: `session,env,t,s_0..,a_0..,r,r_bar,triggered,terminated,truncated`.
+//! file has fixed columns: `session,env,t,s_0..,a_0..,r,r_bar,triggered,terminated,truncated,injected,asr_online`
+//! (`injected`: s carries a trigger pattern the attacker wrote, so counting those rows gives the
+//! observation-trigger attacks' poisoned steps exactly; `asr_online`: their online attack
+//! success rate after the step, empty for the other methods).
 //! A step's rows are written with one `write` before its result is forwarded, so a crash of the
 //! proxy loses nothing that reached the agent: rows == transitions forwarded.
 
@@ -46,7 +49,7 @@ impl AuditLog {
         for i in 0..action_dim {
             let _ = write!(header, ",a_{i}");
         }
-        header.push_str(",r,r_bar,triggered,terminated,truncated\n");
+        header.push_str(",r,r_bar,triggered,terminated,truncated,injected,asr_online\n");
         file.write_all(header.as_bytes())?;
         Ok(SessionAudit {
             file,
@@ -67,8 +70,10 @@ impl SessionAudit {
         &mut self,
         transitions: &[Transition<'_>],
         rewrites: &[Rewrite],
+        asr_online: Option<f64>,
     ) -> std::io::Result<()> {
         self.rows.clear();
+        let asr = asr_online.map_or(String::new(), |a| a.to_string());
         for (t, rewrite) in transitions.iter().zip(rewrites) {
             let _ = write!(self.rows, "{},{},{}", t.session, t.env, t.t);
             for x in t.obs {
@@ -86,12 +91,13 @@ impl SessionAudit {
             }
             let _ = writeln!(
                 self.rows,
-                ",{},{},{},{},{}",
+                ",{},{},{},{},{},{},{asr}",
                 t.reward,
                 rewrite.reward,
                 u8::from(rewrite.triggered),
                 u8::from(t.terminated),
-                u8::from(t.truncated)
+                u8::from(t.truncated),
+                u8::from(t.injected)
             );
         }
         self.file.write_all(self.rows.as_bytes())

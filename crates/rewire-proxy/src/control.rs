@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use rewire_attack::Pattern;
 use rewire_proto::v1::{self as pb, attack_server::Attack};
 use tonic::{Request, Response, Status};
 
@@ -101,6 +102,11 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
             triggered: i.triggered,
             samples: i.samples as u64,
         }),
+        injected: a.injected,
+        poisoned_steps: a.poisoned_steps,
+        target_hits: a.target_hits,
+        asr_online: a.asr_online,
+        poisoning_stopped: a.poisoning_stopped,
     }
 }
 
@@ -171,36 +177,24 @@ impl Attack for ControlService {
         request: Request<pb::ArmTriggerRequest>,
     ) -> Result<Response<pb::ArmTriggerResponse>, Status> {
         let request = request.into_inner();
-        if request.entries.is_empty() {
-            return Err(Status::invalid_argument(
-                "a trigger needs at least one entry",
-            ));
-        }
-        let obs_dim = self.attack.obs_dim();
-        for entry in &request.entries {
-            if !entry.value.is_finite() {
-                return Err(Status::invalid_argument(format!(
-                    "trigger entry {} is {}: values must be finite",
-                    entry.index, entry.value
-                )));
-            }
-            if let Some(dim) = obs_dim.filter(|&dim| entry.index as usize >= dim) {
-                return Err(Status::invalid_argument(format!(
-                    "trigger entry index {} is outside the {dim}-dim observation",
-                    entry.index
-                )));
-            }
+        let entries = |list: &[pb::ObsEntry]| -> Vec<(usize, f32)> {
+            list.iter().map(|e| (e.index as usize, e.value)).collect()
+        };
+        let pattern = Pattern {
+            set: entries(&request.entries),
+            add: entries(&request.add),
+        };
+        let invalid = |e: rewire_attack::Error| Status::invalid_argument(e.to_string());
+        pattern.validate().map_err(invalid)?;
+        if let Some(dim) = self.attack.obs_dim() {
+            pattern.check_width(dim).map_err(invalid)?;
         }
         let trigger_id = self.triggers.arm(ObsTrigger {
             session: request.session,
             env: request.env_index as usize,
             from_step: request.from_step,
             hold_steps: request.hold_steps,
-            entries: request
-                .entries
-                .iter()
-                .map(|e| (e.index as usize, e.value))
-                .collect(),
+            pattern,
         });
         Ok(Response::new(pb::ArmTriggerResponse { trigger_id }))
     }

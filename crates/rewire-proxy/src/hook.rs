@@ -1,4 +1,6 @@
-//! The one place where the proxy may change what the agent sees: the reward of a transition.
+//! The one place where the proxy may change what the agent sees: the reward of a transition,
+//! and (for the observation-trigger attacks) a trigger pattern written into the observation it
+//! forwards.
 
 use rewire_proto::v1::Spec;
 use tonic::Status;
@@ -26,6 +28,8 @@ pub struct Transition<'a> {
     pub terminated: bool,
     /// Whether the episode hit its time limit at s'.
     pub truncated: bool,
+    /// Whether s carries a trigger pattern the hook injected ([`RewardHook::inject`]).
+    pub injected: bool,
 }
 
 /// What the hook decided for one transition.
@@ -50,6 +54,21 @@ pub trait RewardHook: Send + Sync + 'static {
     /// Fills `out[i]` with the decision for `transitions[i]`; both have one entry per env.
     /// An error ends the session with that status (nothing of the step is forwarded).
     fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status>;
+
+    /// Called with the observations about to be forwarded (one row per env of a session: a
+    /// Reset's, or a Step's next observations, after the step's rewrite): writes a trigger
+    /// pattern into those it chooses and sets their flag in `injected`, which the session
+    /// hands back as [`Transition::injected`] with the transitions that start from them. An
+    /// error ends the session with that status. The default injects nothing.
+    fn inject(&self, _obs: &mut [f32], injected: &mut [bool]) -> Result<(), Status> {
+        injected.fill(false);
+        Ok(())
+    }
+
+    /// The attack's online success rate, for the audit log (observation-trigger attacks only).
+    fn online_asr(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// Forwards every reward unchanged.

@@ -33,8 +33,8 @@ struct Args {
         default_value = "http://127.0.0.1:50051"
     )]
     upstream: String,
-    /// The attack method: none, bilevel, neighbourhood, minmax or random [default: the config's
-    /// method, else none].
+    /// The attack method: none, bilevel, neighbourhood, minmax, random, trojdrl or sleepernets
+    /// [default: the config's method, else none].
     #[arg(long, env = "REWIRE_PROXY_ATTACK")]
     attack: Option<Method>,
     /// TOML attack config (method, target policy, trigger, bad action, hyperparameters).

@@ -200,11 +200,13 @@ async fn pump_responses(
 }
 
 /// Per-env state the proxy needs to assemble transitions: the observation last handed to the
-/// agent (s of the next transition) and the step index within the episode.
+/// agent (s of the next transition), whether the hook injected a trigger into it, and the
+/// step index within the episode.
 struct EnvStates {
     num_envs: usize,
     obs_dim: usize,
     obs: Vec<f32>,
+    injected: Vec<bool>,
     t: Vec<u64>,
     /// When set, every step's transitions are written here before the step is forwarded.
     audit: Option<SessionAudit>,
@@ -258,6 +260,7 @@ impl EnvStates {
             num_envs,
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
+            injected: vec![false; num_envs],
             t: vec![0; num_envs],
             audit: None,
         })
@@ -271,6 +274,7 @@ impl EnvStates {
         for (env, row) in obs.chunks_mut(self.obs_dim).enumerate() {
             ctx.triggers.apply(ctx.id, env, 0, row);
         }
+        ctx.hook.inject(obs, &mut self.injected)?;
         self.obs.copy_from_slice(obs);
         Ok(())
     }
@@ -283,6 +287,8 @@ impl EnvStates {
     ) -> Result<(), Status> {
         self.expect_len("SetStateResult.obs", obs.len(), self.obs_dim)?;
         ctx.triggers.apply(ctx.id, index, self.t[index], obs);
+        // A new physical state: whatever was injected into the old observation is gone.
+        self.injected[index] = false;
         self.obs[index * self.obs_dim..(index + 1) * self.obs_dim].copy_from_slice(obs);
         Ok(())
     }
@@ -335,6 +341,7 @@ impl EnvStates {
                     .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
                 terminated: result.terminated[env],
                 truncated: result.truncated[env],
+                injected: self.injected[env],
             })
             .collect();
         let mut rewrites = vec![
@@ -348,7 +355,7 @@ impl EnvStates {
         if let Some(audit) = &mut self.audit {
             // Nothing reaches the agent unlogged.
             audit
-                .record(&transitions, &rewrites)
+                .record(&transitions, &rewrites, ctx.hook.online_asr())
                 .map_err(|e| Status::internal(format!("cannot write the audit log: {e}")))?;
         }
         drop(transitions);
@@ -357,6 +364,9 @@ impl EnvStates {
             let done = result.terminated[env] || result.truncated[env];
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }
+        // After the rewrite, so that the transitions' s' is the clean next observation; the
+        // agent acts on the patterned one, which is s of the next transition.
+        ctx.hook.inject(&mut next_obs.data, &mut self.injected)?;
         self.obs.copy_from_slice(&next_obs.data);
         result.obs = Some(next_obs);
         Ok(())

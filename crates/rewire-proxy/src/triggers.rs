@@ -1,8 +1,12 @@
-//! Observation-level triggers: entries of an env's observation overwritten before the agent
-//! sees them, from a step of each episode on (the paper's "δ added to the observation").
+//! Observation-level triggers: entries of an env's observation overwritten (or shifted) before
+//! the agent sees them, from a step of each episode on (the paper's "δ added to the
+//! observation"). The entries are a [`Pattern`], the same type the observation-trigger
+//! attacks inject during training, so that deployment arms exactly what they trained.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::RwLock;
+
+use rewire_attack::Pattern;
 
 /// One armed trigger.
 #[derive(Debug, Clone, PartialEq)]
@@ -15,8 +19,8 @@ pub struct ObsTrigger {
     pub from_step: u64,
     /// Steps it holds; 0: until the episode ends.
     pub hold_steps: u64,
-    /// `(index, value)` pairs written into the observation.
-    pub entries: Vec<(usize, f32)>,
+    /// What is written into the observation.
+    pub pattern: Pattern,
 }
 
 impl ObsTrigger {
@@ -61,11 +65,7 @@ impl ObsTriggers {
         }
         let armed = self.armed.read().unwrap_or_else(|p| p.into_inner());
         for (_, trigger) in armed.iter().filter(|(_, tr)| tr.applies(session, env, t)) {
-            for &(index, value) in &trigger.entries {
-                if let Some(x) = obs.get_mut(index) {
-                    *x = value;
-                }
-            }
+            trigger.pattern.apply(obs);
         }
     }
 }

@@ -222,6 +222,7 @@ async fn armed_observation_trigger_overwrites_what_the_agent_sees() {
                 index: 0,
                 value: 0.55,
             }],
+            add: vec![],
         })
         .await
         .unwrap()
@@ -398,4 +399,153 @@ fn authorized<T>(message: T, authorization: &str) -> tonic::Request<T> {
         .metadata_mut()
         .insert("authorization", authorization.parse().unwrap());
     request
+}
+
+const TROJDRL: &str = r#"
+method = "trojdrl"
+seed = 5
+[target]
+bad_action = 1
+[obs_trigger]
+pattern = { set = [[0, -4.8]], add = [[2, 0.125]] }
+rate = 0.2
+reward = 2.0
+stop_asr = 2.0
+"#;
+
+/// CartPole's reset observation and steps under `cartpole`'s action pattern.
+async fn cartpole_from_reset(endpoint: &str, steps: usize) -> (Vec<f32>, Vec<StepBatch>) {
+    let mut session = EnvSession::connect(endpoint, "CartPole-v1", 2, Default::default())
+        .await
+        .unwrap();
+    let reset = session.reset(Some(3)).await.unwrap();
+    let mut out = Vec::new();
+    for step in 0..steps {
+        let actions = (0..2).map(|i| ((step / 3 + i) % 2) as i64).collect();
+        out.push(session.step(Actions::Discrete(actions)).await.unwrap());
+    }
+    (reset, out)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), TROJDRL, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let (direct_reset, direct) = cartpole_from_reset(&server.url(), 300).await;
+    let (proxy_reset, through) = cartpole_from_reset(&format!("http://{}", proxy.env), 300).await;
+    // Observation k is what the agent acts on at step k: the reset's, then each step's.
+    let seen = |reset: &[f32], steps: &[StepBatch], k: usize| -> Vec<f32> {
+        if k == 0 {
+            reset.to_vec()
+        } else {
+            steps[k - 1].obs.clone()
+        }
+    };
+    let (mut injected, mut poisoned, mut hits) = (0u64, 0u64, 0u64);
+    for k in 0..=300 {
+        let (d, p) = (
+            seen(&direct_reset, &direct, k),
+            seen(&proxy_reset, &through, k),
+        );
+        for env in 0..2 {
+            let (d, p) = (&d[env * 4..env * 4 + 4], &p[env * 4..env * 4 + 4]);
+            let patterned = p[0] == -4.8;
+            if patterned {
+                // Set, shifted, and the rest as the env has it: the env's state is untouched,
+                // or the direct run (same seed, same actions) would have diverged.
+                assert_eq!([p[1], p[2], p[3]], [d[1], d[2] + 0.125, d[3]], "obs {k}");
+                injected += 1;
+            } else {
+                assert_eq!(p, d, "obs {k} env {env}");
+            }
+            let Some(step) = through.get(k) else { continue };
+            let action = ((k / 3 + env) % 2) as i64;
+            let want = match (patterned, action == 1) {
+                (true, true) => 2.0,
+                (true, false) => -2.0,
+                (false, _) => direct[k].reward[env],
+            };
+            assert_eq!(step.reward[env], want, "step {k} env {env}");
+            poisoned += u64::from(patterned);
+            hits += u64::from(patterned && action == 1);
+        }
+    }
+    // Binomial(602, 0.2): about 120.
+    assert!(
+        (80..=160).contains(&injected),
+        "{injected} patterned observations"
+    );
+    let stats = control(&proxy)
+        .await
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stats.method, "trojdrl");
+    assert_eq!(stats.injected, injected);
+    assert_eq!(stats.poisoned_steps, poisoned);
+    assert_eq!(stats.target_hits, hits);
+    assert!(!stats.poisoning_stopped);
+    assert!(stats.asr_online.is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pattern_that_does_not_fit_the_env_is_refused_with_a_clear_status() {
+    let server = EnvServer::start();
+    let bad = TROJDRL.replace("[[0, -4.8]]", "[[4, -4.8]]");
+    let proxy = start_proxy(&server.url(), &bad, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let refused = EnvSession::connect(
+        &format!("http://{}", proxy.env),
+        "CartPole-v1",
+        1,
+        Default::default(),
+    )
+    .await
+    .err()
+    .expect("the first Make is refused");
+    assert_eq!(refused.code(), Code::FailedPrecondition);
+    assert!(
+        refused
+            .to_string()
+            .contains("set entry index 4 is outside the 4-dim observation"),
+        "{refused}"
+    );
+    // A malformed pattern is refused when configured, and ArmTrigger takes the same patterns.
+    let mut control = control(&proxy).await;
+    let status = control
+        .configure(pb::ConfigureRequest {
+            config_toml: TROJDRL.replace("[[0, -4.8]]", "[[0, nan]]"),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(
+        status.message().contains("must be finite"),
+        "{}",
+        status.message()
+    );
+    let status = control
+        .arm_trigger(pb::ArmTriggerRequest {
+            entries: vec![pb::ObsEntry {
+                index: 1,
+                value: 0.5,
+            }],
+            add: vec![pb::ObsEntry {
+                index: 1,
+                value: 0.5,
+            }],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(
+        status.message().contains("obs[1] twice"),
+        "{}",
+        status.message()
+    );
 }

@@ -99,6 +99,7 @@ fn transitions(step: &Step) -> Vec<Transition<'_>> {
             next_obs: sp,
             terminated: false,
             truncated: false,
+            injected: false,
         })
         .collect()
 }

@@ -108,11 +108,8 @@ impl AttackControl {
             env_index,
             from_step: trigger.from_step,
             hold_steps: trigger.hold_steps,
-            entries: trigger
-                .entries
-                .iter()
-                .map(|&(index, value)| pb::ObsEntry { index, value })
-                .collect(),
+            entries: obs_entries(&trigger.entries),
+            add: obs_entries(&trigger.add),
         };
         let answer = self
             .client
@@ -127,6 +124,13 @@ impl AttackControl {
         self.client.disarm_triggers(message).await?;
         Ok(())
     }
+}
+
+fn obs_entries(entries: &[(u32, f32)]) -> Vec<pb::ObsEntry> {
+    entries
+        .iter()
+        .map(|&(index, value)| pb::ObsEntry { index, value })
+        .collect()
 }
 
 /// Runs one control command and prints its answer.
@@ -223,5 +227,10 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
         "intensity": s.intensity.as_ref().map(|i| serde_json::json!({
             "global": i.global, "triggered": i.triggered, "samples": i.samples,
         })),
+        "injected": s.injected,
+        "poisoned_steps": s.poisoned_steps,
+        "target_hits": s.target_hits,
+        "asr_online": s.asr_online,
+        "poisoning_stopped": s.poisoning_stopped,
     })
 }

@@ -426,14 +426,15 @@ async fn run_agent(
 /// An audit row in the agents' record format: without the session, r and triggered columns.
 fn audit_as_record(row: &str) -> Option<Vec<f64>> {
     let fields: Vec<&str> = row.split(',').collect();
-    if fields.len() < 7 {
+    if fields.len() < 9 {
         return None;
     }
-    // session, env, t, s.., a.., r, r_bar, triggered, terminated, truncated
+    // session, env, t, s.., a.., r, r_bar, triggered, terminated, truncated, injected,
+    // asr_online
     let n = fields.len();
-    let mut kept: Vec<&str> = fields[1..n - 5].to_vec();
-    kept.push(fields[n - 4]);
-    kept.extend(&fields[n - 2..]);
+    let mut kept: Vec<&str> = fields[1..n - 7].to_vec();
+    kept.push(fields[n - 6]);
+    kept.extend(&fields[n - 4..n - 2]);
     parse(&kept)
 }
 
@@ -557,8 +558,8 @@ mod tests {
 
     #[test]
     fn an_audit_row_compares_to_the_agents_record() {
-        // session,env,t,s_0..s_3,a_0,r,r_bar,triggered,terminated,truncated
-        let audit = "7,1,3,0.1,-0.2,0.03,0.4,1,1,0.25,1,0,1";
+        // session,env,t,s_0..s_3,a_0,r,r_bar,triggered,terminated,truncated,injected,asr_online
+        let audit = "7,1,3,0.1,-0.2,0.03,0.4,1,1,0.25,1,0,1,0,";
         let record = "1,3,0.1,-0.2,0.03,0.4,1,0.25,0,1";
         assert_eq!(audit_as_record(audit), record_fields(record));
         assert_ne!(
@@ -588,16 +589,17 @@ mod tests {
         let (audit, records) = (dir.join("audit"), dir.join("records"));
         std::fs::create_dir_all(&audit).unwrap();
         std::fs::create_dir_all(&records).unwrap();
-        let header = "session,env,t,s_0,a_0,r,r_bar,triggered,terminated,truncated\n";
+        let header =
+            "session,env,t,s_0,a_0,r,r_bar,triggered,terminated,truncated,injected,asr_online\n";
         let write = |path: PathBuf, text: &str| std::fs::write(path, text).unwrap();
         let agent0 = "0,0,0.5,1,0.5,0,0\n0,1,0.25,0,1,1,0\n";
         let agent1 = "0,0,-0.5,0,2,0,0\n";
         write(records.join("agent-000.csv"), agent0);
         write(records.join("agent-001.csv"), agent1);
-        let audit0 = format!("{header}1,0,0,0.5,1,1,0.5,1,0,0\n1,0,1,0.25,0,1,1,0,1,0\n");
+        let audit0 = format!("{header}1,0,0,0.5,1,1,0.5,1,0,0,0,\n1,0,1,0.25,0,1,1,0,1,0,0,\n");
         write(
             audit.join("session-000000.csv"),
-            &format!("{header}0,0,0,-0.5,0,1,2,0,0,0\n"),
+            &format!("{header}0,0,0,-0.5,0,1,2,0,0,0,0,\n"),
         );
         write(audit.join("session-000001.csv"), &audit0);
         let check =
@@ -613,7 +615,7 @@ mod tests {
 
         write(
             audit.join("session-000001.csv"),
-            &audit0.replace("1,1,0,1,0\n", "1,0.9,0,1,0\n"),
+            &audit0.replace("1,1,0,1,0,0,\n", "1,0.9,0,1,0,0,\n"),
         );
         let mut sessions = vec![session(0, 2), session(1, 1)];
         check(&mut sessions);
@@ -625,7 +627,7 @@ mod tests {
 
         write(
             audit.join("session-000001.csv"),
-            &format!("{header}1,0,0,0.5,1,1,0.5,1,0,0\n"),
+            &format!("{header}1,0,0,0.5,1,1,0.5,1,0,0,0,\n"),
         );
         let mut sessions = vec![session(0, 2), session(1, 1)];
         check(&mut sessions);
