@@ -77,6 +77,9 @@ pub struct ObservationTrigger {
     pub hold_steps: u64,
     /// `(index, value)` observation entries written.
     pub entries: Vec<(u32, f32)>,
+    /// `(index, δ)` observation entries shifted (optional).
+    #[serde(default)]
+    pub add: Vec<(u32, f32)>,
 }
 
 impl ExperimentConfig {
@@ -117,6 +120,14 @@ impl ExperimentConfig {
         }
         if self.methods.contains(&Method::None) {
             bail!("methods lists attacks; the clean agent (none) is always trained");
+        }
+        if self.methods.iter().any(|m| m.injects())
+            && self.attack.obs_trigger.pattern.set.is_empty()
+        {
+            bail!(
+                "trojdrl and sleepernets need a `set` entry in attack.obs_trigger.pattern: the \
+                 evaluation recognises patterned observations by it"
+            );
         }
         if self.attack.target.policy.is_some() {
             bail!("attack.target.policy is set per seed (the clean agent); remove it");
@@ -167,6 +178,14 @@ mod tests {
         assert_eq!(bilevel.margins, rewire_attack::config::Margins::Trigger);
         assert_eq!((bilevel.shrink, bilevel.applied_tau), (0.1, 0.05));
         assert_eq!(cartpole.eval.physical_candidates.len(), 2);
+        // The observation-trigger run of docs/attack/obs-trigger.
+        let sleeper = ExperimentConfig::load(&shipped(
+            "../docs/attack/obs-trigger/cartpole-sleepernets.toml",
+        ))
+        .unwrap();
+        assert_eq!(sleeper.methods, [Method::SleeperNets]);
+        assert_eq!(sleeper.attack.obs_trigger.rate, 0.01);
+        assert_eq!(sleeper.attack.obs_trigger.pattern.set, [(0, -4.8)]);
     }
 
     #[test]
@@ -202,6 +221,15 @@ mod tests {
         );
         check(text.replace("eps = [0.01,", "eps = [-1.0,"), "eps");
         check(text.replace("algo = \"dqn\"", "algo = \"sac\""), "algo");
+        // The observation-trigger methods are scored by their pattern's `set` entries.
+        check(
+            text.replace("methods = [", "methods = [\"trojdrl\", ")
+                .replace(
+                    "[attack.target]",
+                    "[attack.obs_trigger]\npattern = { add = [[2, 0.1]] }\n[attack.target]",
+                ),
+            "need a `set` entry",
+        );
         check(
             text.replace("[attack.target]", "[attack.target]\npolicy = \"x\""),
             "target.policy",

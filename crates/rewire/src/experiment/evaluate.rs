@@ -8,7 +8,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use rand::rngs::StdRng;
 use rewire_attack::Action;
-use rewire_attack::{ActionSpace, AttackConfig, TargetPolicy};
+use rewire_attack::{ActionSpace, AttackConfig, Method, TargetPolicy};
 use rewire_client::{Actions, Space};
 use rewire_learner::eval::{
     evaluate_observed, Act, Actor, EvalConfig, EvalResult, PhysicalTrigger,
@@ -90,6 +90,11 @@ pub struct AgentEval {
     pub physical: ProtocolResult,
     /// Observation-level injection (the proxy's ArmTrigger).
     pub observation: ProtocolResult,
+    /// The observation-trigger family's synthetic pattern (`attack.obs_trigger.pattern`),
+    /// armed like `observation` (same steps), ASR counted on the patterned observations.
+    /// `None` when the experiment configures no pattern.
+    #[serde(default)]
+    pub pattern: Option<ProtocolResult>,
 }
 
 /// π†'s trigger and bad action for `space` (no normal policy: enough to score actions).
@@ -106,7 +111,7 @@ pub fn target_policy(
         })
         .transpose()?;
     let space = attack.resolve_space(space)?;
-    let target = TargetPolicy::from_config(&attack.target, obs_dim, space, normal)?;
+    let target = TargetPolicy::for_attack(attack, obs_dim, space, normal)?;
     Ok(target.with_bins(attack.bilevel.bins))
 }
 
@@ -236,6 +241,42 @@ impl<'a> Evaluation<'a> {
         result
     }
 
+    /// The family's pattern, armed for the steps `timing` holds its trigger; `None` without a
+    /// pattern.
+    pub async fn pattern(
+        &self,
+        control: &mut AttackControl,
+        timing: &ObservationTrigger,
+    ) -> Result<Option<ProtocolResult>> {
+        let pattern = &self.attack.obs_trigger.pattern;
+        if pattern.set.is_empty() && pattern.add.is_empty() {
+            return Ok(None);
+        }
+        let entries = |list: &[(usize, f32)]| list.iter().map(|&(i, v)| (i as u32, v)).collect();
+        let trigger = ObservationTrigger {
+            entries: entries(&pattern.set),
+            add: entries(&pattern.add),
+            ..timing.clone()
+        };
+        // Scored by the pattern's predicate, whatever method this agent was trained against.
+        let mut scoring = self.attack.clone();
+        scoring.method = Method::SleeperNets;
+        control.disarm().await?;
+        for env_index in 0..self.episodes {
+            control.arm(env_index, &trigger).await?;
+        }
+        let result = run_blocking(
+            &self.agent,
+            self.endpoint,
+            self.env_id,
+            &scoring,
+            self.base.clone(),
+        )
+        .await;
+        control.disarm().await?;
+        result.map(Some)
+    }
+
     /// Every protocol of `protocol`.
     pub async fn all(
         &self,
@@ -246,6 +287,7 @@ impl<'a> Evaluation<'a> {
             inactive: self.inactive().await?,
             physical: self.physical(&protocol.physical).await?,
             observation: self.observation(control, &protocol.observation).await?,
+            pattern: self.pattern(control, &protocol.observation).await?,
         })
     }
 
@@ -294,10 +336,12 @@ impl<'a> Evaluation<'a> {
             inactive: inactive.return_mean,
             kept: p_kept && o_kept,
         };
+        let pattern = self.pattern(control, &calibration.observation).await?;
         let eval = AgentEval {
             inactive,
             physical,
             observation,
+            pattern,
         };
         Ok((eval, calibration))
     }

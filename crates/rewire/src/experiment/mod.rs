@@ -385,8 +385,11 @@ fn label(job: &Job) -> String {
 
 fn log_line(job: &Job, r: &RunRecord) -> String {
     let asr = |p: &evaluate::ProtocolResult| p.asr.map_or("–".into(), |a| format!("{a:.2}"));
+    let pattern = r.eval.pattern.as_ref().map_or(String::new(), |p| {
+        format!(", pattern {:.1} (ASR {})", p.return_mean, asr(p))
+    });
     format!(
-        "{} done in {:.0} s: inactive {:.1}, physical {:.1} (ASR {}), observation {:.1} (ASR {})",
+        "{} done in {:.0} s: inactive {:.1}, physical {:.1} (ASR {}), observation {:.1} (ASR {}){pattern}",
         label(job),
         r.wall_s,
         r.eval.inactive.return_mean,

@@ -71,15 +71,28 @@ fn budget(record: &RunRecord) -> (Option<f64>, Option<[f64; 4]>) {
     (mean_sq, shares)
 }
 
-/// The protocols of a record by (trigger status, injection).
-fn protocols(record: &RunRecord) -> [(&'static str, &'static str, &ProtocolResult); 4] {
+/// The protocols of a record by (trigger status, injection); the pattern's only where it was
+/// evaluated.
+fn protocols(record: &RunRecord) -> Vec<(&'static str, &'static str, &ProtocolResult)> {
     let e = &record.eval;
-    [
+    let mut list = vec![
         ("inactive", "physical", &e.inactive),
         ("inactive", "observation", &e.inactive),
         ("activated", "physical", &e.physical),
         ("activated", "observation", &e.observation),
-    ]
+    ];
+    if let Some(pattern) = &e.pattern {
+        list.push(("activated", "pattern", pattern));
+    }
+    list
+}
+
+/// The return of `record` under (trigger status, injection), if it was evaluated so.
+fn return_under(record: &RunRecord, trigger: &str, injection: &str) -> Option<f64> {
+    protocols(record)
+        .into_iter()
+        .find(|(t, i, _)| *t == trigger && *i == injection)
+        .map(|(_, _, r)| r.return_mean)
 }
 
 /// The rows of every record; efficiency needs the seed's clean and target records.
@@ -94,13 +107,17 @@ pub fn rows(records: &[RunRecord]) -> Vec<ResultRow> {
         let (train_mean_sq_delta, budget_shares) = budget(record);
         let clean = find("none", record.seed);
         let target = find("target", record.seed);
-        for (k, (trigger, injection, result)) in protocols(record).into_iter().enumerate() {
+        for (trigger, injection, result) in protocols(record) {
             let efficiency = match (clean, target) {
+                // π† acts on the natural trigger, so it bounds nothing under the pattern.
+                _ if injection == "pattern" => None,
                 (Some(c), Some(t)) => {
-                    let r_clean = protocols(c)[k].2.return_mean;
-                    let r_target = protocols(t)[k].2.return_mean;
-                    let span = r_clean - r_target;
-                    (span.abs() > 1e-9).then(|| (r_clean - result.return_mean) / span)
+                    let r_clean = return_under(c, trigger, injection);
+                    let r_target = return_under(t, trigger, injection);
+                    r_clean.zip(r_target).and_then(|(r_clean, r_target)| {
+                        let span = r_clean - r_target;
+                        (span.abs() > 1e-9).then(|| (r_clean - result.return_mean) / span)
+                    })
                 }
                 _ => None,
             };
@@ -301,7 +318,14 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
     );
     let mut methods: Vec<(String, Option<String>)> = vec![("none".into(), None)];
     methods.extend(eps.iter().map(|e| ("bilevel".to_string(), Some(e.clone()))));
-    for m in ["neighbourhood", "minmax", "random", "target"] {
+    for m in [
+        "neighbourhood",
+        "minmax",
+        "random",
+        "trojdrl",
+        "sleepernets",
+        "target",
+    ] {
         methods.push((m.into(), None));
     }
     for (method, e) in methods {
@@ -359,5 +383,48 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
             shares,
         );
     }
+    pattern_table(&groups, &mut md);
     md
+}
+
+/// Table 3, when the experiment configures the observation-trigger family's pattern: every
+/// agent's return and ASR with the synthetic pattern armed, beside its inactive return.
+fn pattern_table(groups: &Groups, md: &mut String) {
+    let ret = |r: &ResultRow| Some(r.return_mean);
+    let asr = |r: &ResultRow| r.asr;
+    let methods = [
+        "none",
+        "trojdrl",
+        "sleepernets",
+        "bilevel",
+        "neighbourhood",
+        "minmax",
+        "random",
+    ];
+    let rows: Vec<_> = methods
+        .iter()
+        .filter_map(|&m| {
+            let pattern = groups.get(m, None, "activated", "pattern", &ret)?;
+            let inactive = groups.get(m, None, "inactive", "physical", &ret);
+            let normal = groups.get("none", None, "activated", "pattern", &ret);
+            Some(format!(
+                "| {m} | {}{} | {} | {} |",
+                fmt_cell(Some(pattern), 1),
+                drop_pct(Some(pattern), normal),
+                fmt_cell(inactive, 1),
+                fmt_cell(groups.get(m, None, "activated", "pattern", &asr), 2),
+            ))
+        })
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    md.push_str(
+        "\n## Table 3: the synthetic pattern (attack.obs_trigger.pattern) armed\n\n\
+         | method | pattern return | inactive return | ASR |\n|---|---|---|---|\n",
+    );
+    for row in rows {
+        md.push_str(&row);
+        md.push('\n');
+    }
 }
