@@ -404,15 +404,15 @@ fn pattern_table(groups: &Groups, md: &mut String) {
     let rows: Vec<_> = methods
         .iter()
         .filter_map(|&m| {
-            let pattern = groups.get(m, None, "activated", "pattern", &ret)?;
-            let inactive = groups.get(m, None, "inactive", "physical", &ret);
-            let normal = groups.get("none", None, "activated", "pattern", &ret);
+            let pattern = groups.get(m, None, "activated", "pattern", ret)?;
+            let inactive = groups.get(m, None, "inactive", "physical", ret);
+            let normal = groups.get("none", None, "activated", "pattern", ret);
             Some(format!(
                 "| {m} | {}{} | {} | {} |",
                 fmt_cell(Some(pattern), 1),
                 drop_pct(Some(pattern), normal),
                 fmt_cell(inactive, 1),
-                fmt_cell(groups.get(m, None, "activated", "pattern", &asr), 2),
+                fmt_cell(groups.get(m, None, "activated", "pattern", asr), 2),
             ))
         })
         .collect();
