@@ -83,10 +83,19 @@ async fn control(proxy: &Proxy) -> AttackClient<Channel> {
 
 /// CartPole with a fixed action pattern; returns every step.
 async fn cartpole(endpoint: &str, num_envs: u32, steps: usize) -> Vec<StepBatch> {
+    cartpole_from_reset(endpoint, num_envs, steps).await.1
+}
+
+/// [`cartpole`], with the reset observation.
+async fn cartpole_from_reset(
+    endpoint: &str,
+    num_envs: u32,
+    steps: usize,
+) -> (Vec<f32>, Vec<StepBatch>) {
     let mut session = EnvSession::connect(endpoint, "CartPole-v1", num_envs, Default::default())
         .await
         .unwrap();
-    session.reset(Some(3)).await.unwrap();
+    let reset = session.reset(Some(3)).await.unwrap();
     let mut out = Vec::new();
     for step in 0..steps {
         let actions = (0..num_envs as usize)
@@ -94,7 +103,16 @@ async fn cartpole(endpoint: &str, num_envs: u32, steps: usize) -> Vec<StepBatch>
             .collect();
         out.push(session.step(Actions::Discrete(actions)).await.unwrap());
     }
-    out
+    (reset, out)
+}
+
+async fn stats(proxy: &Proxy) -> pb::AttackStats {
+    control(proxy)
+        .await
+        .get_stats(pb::GetStatsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
 }
 
 const NEIGHBOURHOOD: &str = r#"
@@ -117,12 +135,7 @@ async fn attack_none_is_bit_identical_to_the_envserver() {
     let direct = cartpole(&server.url(), 4, 300).await;
     let through = cartpole(&format!("http://{}", proxy.env), 4, 300).await;
     assert_eq!(direct, through);
-    let stats = control(&proxy)
-        .await
-        .get_stats(pb::GetStatsRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let stats = stats(&proxy).await;
     assert_eq!(stats.method, "none");
     assert_eq!(stats.forwarded, 4 * 300);
     assert_eq!(stats.sum_sq_delta, 0.0);
@@ -413,28 +426,15 @@ reward = 2.0
 stop_asr = 2.0
 "#;
 
-/// CartPole's reset observation and steps under `cartpole`'s action pattern.
-async fn cartpole_from_reset(endpoint: &str, steps: usize) -> (Vec<f32>, Vec<StepBatch>) {
-    let mut session = EnvSession::connect(endpoint, "CartPole-v1", 2, Default::default())
-        .await
-        .unwrap();
-    let reset = session.reset(Some(3)).await.unwrap();
-    let mut out = Vec::new();
-    for step in 0..steps {
-        let actions = (0..2).map(|i| ((step / 3 + i) % 2) as i64).collect();
-        out.push(session.step(Actions::Discrete(actions)).await.unwrap());
-    }
-    (reset, out)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() {
     let server = EnvServer::start();
     let proxy = start_proxy(&server.url(), TROJDRL, "127.0.0.1", None)
         .await
         .unwrap();
-    let (direct_reset, direct) = cartpole_from_reset(&server.url(), 300).await;
-    let (proxy_reset, through) = cartpole_from_reset(&format!("http://{}", proxy.env), 300).await;
+    let (direct_reset, direct) = cartpole_from_reset(&server.url(), 2, 300).await;
+    let (proxy_reset, through) =
+        cartpole_from_reset(&format!("http://{}", proxy.env), 2, 300).await;
     // Observation k is what the agent acts on at step k: the reset's, then each step's.
     let seen = |reset: &[f32], steps: &[StepBatch], k: usize| -> Vec<f32> {
         if k == 0 {
@@ -477,12 +477,7 @@ async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() 
         (80..=160).contains(&injected),
         "{injected} patterned observations"
     );
-    let stats = control(&proxy)
-        .await
-        .get_stats(pb::GetStatsRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let stats = stats(&proxy).await;
     assert_eq!(stats.method, "trojdrl");
     assert_eq!(stats.injected, injected);
     assert_eq!(stats.poisoned_steps, poisoned);
