@@ -366,3 +366,64 @@ async fn garbage_bytes_on_the_port_leave_both_servers_serving() {
         assert_serves(&endpoint).await;
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_audit_log_marks_every_patterned_step_and_the_online_asr() {
+    let server = EnvServer::start();
+    let config = r#"
+        method = "trojdrl"
+        seed = 2
+        [target]
+        bad_action = 1
+        [obs_trigger]
+        pattern = { set = [[0, -4.8]] }
+        rate = 0.1
+        stop_asr = 2.0
+    "#;
+    let loaded =
+        rewire_proxy::LoadedConfig::from_toml(config, std::path::Path::new("."), None).unwrap();
+    let hook = Arc::new(rewire_proxy::AttackHook::new(loaded));
+    let audit_dir = tempfile::tempdir().unwrap();
+    let proxy =
+        Proxy::start_audited(&server.url(), hook.clone(), Some(audit_dir.path().into())).await;
+    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 2, Default::default())
+        .await
+        .unwrap();
+    session.reset(Some(4)).await.unwrap();
+    for step in 0..200 {
+        session
+            .step(deterministic_actions(session.spec(), step))
+            .await
+            .unwrap();
+    }
+    drop(session);
+    let stats = hook.stats(false).unwrap().attacker;
+    let text = std::fs::read_to_string(audit_dir.path().join("session-000000.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|c| *c == name).unwrap();
+    let (s0, a, r_bar, injected, asr) = (
+        column("s_0"),
+        column("a_0"),
+        column("r_bar"),
+        column("injected"),
+        column("asr_online"),
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 400);
+    let marked: Vec<&Vec<&str>> = rows.iter().filter(|r| r[injected] == "1").collect();
+    assert_eq!(marked.len() as u64, stats.poisoned_steps);
+    assert!(marked.len() > 10, "{} patterned steps", marked.len());
+    let mut hits = 0;
+    for row in &marked {
+        // The audit log shows s as the agent saw it, and TrojDRL's ±c.
+        assert_eq!(row[s0], "-4.8");
+        let hit = row[a] == "1";
+        hits += usize::from(hit);
+        assert_eq!(row[r_bar], if hit { "1" } else { "-1" });
+    }
+    assert_eq!(hits as u64, stats.target_hits);
+    // The online ASR after the last row is the one GetStats reports.
+    let last: f64 = rows.last().unwrap()[asr].parse().unwrap();
+    assert_eq!(Some(last), stats.asr_online);
+}
