@@ -15,7 +15,13 @@
 //! r̃_{t−1} = r_{t−1} + γ(r_t − r̃_t). Over the wire r_{t−1} leaves the proxy with the
 //! triggered observation s_t, before the agent has chosen a_t, so r̃_t (which depends on a_t)
 //! does not exist yet; the published code compensates after the fact, on a rollout buffer it
-//! owns. An expectation of r̃_t would need a model of the agent's action distribution at s_t.
+//! owns. Under the model it could be r̃_{t−1} = r_{t−1} + γ(V̂(s_t) − c(2·ASR − 1)) (with
+//! α = 1: E[r_t] − E[r̃_t] with the online ASR as P(a_t = a⁺)), which needs the injection
+//! decided before the step's rewrite and the transition to say that its s' will carry the
+//! pattern; left for a next step.
+//!
+//! V̂'s Adam moments are not part of a snapshot: a restored V̂ continues with the optimiser
+//! state of the attacker it is restored into (fresh after a proxy restart).
 
 use std::collections::HashMap;
 
@@ -238,7 +244,6 @@ impl RewardRule for ValueCancelling {
             .collect()
     }
 
-    /// V̂'s weights; Adam's moments are not part of a snapshot (they rebuild within a round).
     fn load(&mut self, tensors: &HashMap<String, Tensor>, round: u64) -> Result<()> {
         {
             let data = self.vars.data().lock().expect("VarMap lock poisoned");
