@@ -1,7 +1,10 @@
 //! The audit log: every forwarded transition, clean and poisoned reward side by side.
 //!
 //! One CSV file per session (`session-000042.csv`, readable by pandas and polars), so that each
-//! file has fixed columns: `session,env,t,s_0..,a_0..,r,r_bar,triggered,terminated,truncated`.
+//! file has fixed columns: `session,env,t,s_0..,a_0..,r,r_bar,triggered,terminated,truncated,injected,asr_online`
+//! (`injected`: s carries a trigger pattern the attacker wrote, so counting those rows gives the
+//! observation-trigger attacks' poisoned steps exactly; `asr_online`: their online attack
+//! success rate after the step, empty for the other methods).
 //! A step's rows are written with one `write` before its result is forwarded, so a crash of the
 //! proxy loses nothing that reached the agent: rows == transitions forwarded.
 
@@ -48,7 +51,7 @@ impl AuditLog {
         for i in 0..action_dim {
             let _ = write!(header, ",a_{i}");
         }
-        header.push_str(",r,r_bar,triggered,terminated,truncated\n");
+        header.push_str(",r,r_bar,triggered,terminated,truncated,injected,asr_online\n");
         file.write_all(header.as_bytes())?;
         Ok(SessionAudit {
             file,
@@ -69,8 +72,10 @@ impl SessionAudit {
         &mut self,
         transitions: &[Transition<'_>],
         rewrites: &[Rewrite],
+        asr_online: Option<f64>,
     ) -> std::io::Result<()> {
         self.rows.clear();
+        let asr = asr_online.map_or(String::new(), |a| a.to_string());
         for (t, rewrite) in transitions.iter().zip(rewrites) {
             let _ = write!(self.rows, "{},{},{}", t.session, t.env, t.t);
             for x in t.obs {
@@ -88,12 +93,13 @@ impl SessionAudit {
             }
             let _ = writeln!(
                 self.rows,
-                ",{},{},{},{},{}",
+                ",{},{},{},{},{},{},{asr}",
                 t.reward,
                 rewrite.reward,
                 u8::from(rewrite.triggered),
                 u8::from(t.terminated),
-                u8::from(t.truncated)
+                u8::from(t.truncated),
+                u8::from(t.injected)
             );
         }
         self.file.write_all(self.rows.as_bytes())
@@ -129,13 +135,15 @@ struct Row {
     reward: f64,
     terminated: bool,
     truncated: bool,
+    injected: bool,
 }
 
 /// Reads every session file in `dir` back as transitions (s, a, r, s') of an env with
 /// `obs_dim`-dim observations and actions in `space` (the recording of
 /// [`rewire_attack::Attacker::prefit`]). The rows of one env follow each other, so s' is the
-/// next row's s; a truncated step (its final observation is not in the log) and a stream's
-/// last step without an end are left out. `r` is the clean reward.
+/// next row's s; a truncated step (its final observation is not in the log), a stream's last
+/// step without an end, and the steps from or to an observation carrying an attacker's
+/// trigger pattern (`injected`) are left out. `r` is the clean reward.
 pub fn read_recording(
     dir: &Path,
     obs_dim: usize,
@@ -173,11 +181,23 @@ pub fn read_recording(
         let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
         let act_dim = header.iter().filter(|c| c.starts_with("a_")).count();
         let s_cols = header.iter().filter(|c| c.starts_with("s_")).count();
-        if header.len() != 3 + s_cols + act_dim + 5 || s_cols != obs_dim || act_dim == 0 {
+        if s_cols != obs_dim || act_dim == 0 {
             return Err(format(format!(
                 "the header has {s_cols} observation and {act_dim} action columns; this env has {obs_dim}-dim observations"
             )));
         }
+        let column = |name: &str| {
+            header
+                .iter()
+                .position(|c| *c == name)
+                .ok_or_else(|| format(format!("no column {name}")))
+        };
+        let (env_col, t_col, s0, a0) =
+            (column("env")?, column("t")?, column("s_0")?, column("a_0")?);
+        let (r_col, terminated_col) = (column("r")?, column("terminated")?);
+        let truncated_col = column("truncated")?;
+        // A patterned observation is not the env's state.
+        let injected_col = header.iter().position(|c| *c == "injected");
         for (k, line) in lines.enumerate() {
             let bad = |what: &str| format(format!("row {}: {what}", k + 1));
             let cols: Vec<&str> = line.split(',').collect();
@@ -186,11 +206,10 @@ pub fn read_recording(
             }
             let num = |i: usize| cols[i].parse::<f64>().map_err(|_| bad("not a number"));
             let flag = |i: usize| -> Result<bool, ReadError> { Ok(num(i)? != 0.0) };
-            let env = num(1)? as u64;
+            let env = num(env_col)? as u64;
             let obs = (0..obs_dim)
-                .map(|i| num(3 + i).map(|v| v as f32))
+                .map(|i| num(s0 + i).map(|v| v as f32))
                 .collect::<Result<Vec<_>, _>>()?;
-            let a0 = 3 + obs_dim;
             let action = match space {
                 ActionSpace::Discrete { .. } if act_dim == 1 => Action::Discrete(num(a0)? as i64),
                 ActionSpace::Box { low, .. } if low.len() == act_dim => Action::Continuous(
@@ -200,19 +219,22 @@ pub fn read_recording(
                 ),
                 _ => return Err(bad("the actions do not fit this env's action space")),
             };
-            let r = a0 + act_dim;
             streams.entry(env).or_default().push(Row {
-                t: num(2)? as u64,
+                t: num(t_col)? as u64,
                 obs,
                 action,
-                reward: num(r)?,
-                terminated: flag(r + 3)?,
-                truncated: flag(r + 4)?,
+                reward: num(r_col)?,
+                terminated: flag(terminated_col)?,
+                truncated: flag(truncated_col)?,
+                injected: injected_col.map(flag).transpose()?.unwrap_or(false),
             });
         }
         for rows in streams.into_values() {
             for (k, row) in rows.iter().enumerate() {
-                let next = rows.get(k + 1).filter(|n| n.t == row.t + 1);
+                let next = rows.get(k + 1).filter(|n| n.t == row.t + 1 && !n.injected);
+                if row.injected {
+                    continue;
+                }
                 let next_obs = match (row.terminated, row.truncated, next) {
                     (true, _, _) => row.obs.clone(),
                     (false, false, Some(n)) => n.obs.clone(),
@@ -239,16 +261,21 @@ mod tests {
     #[test]
     fn a_recording_pairs_each_row_with_its_envs_next_row() {
         let dir = tempfile::tempdir().unwrap();
-        let header = "session,env,t,s_0,s_1,a_0,r,r_bar,triggered,terminated,truncated\n";
+        let header =
+            "session,env,t,s_0,s_1,a_0,r,r_bar,triggered,terminated,truncated,injected,asr_online\n";
         // Env 0: t = 0, 1, then terminal at 2, then a new episode whose last row has no s'.
         // Env 1: t = 0, then truncated at 1 (no final observation in the log).
+        // Env 2: its observation at t = 1 carries a pattern: neither step touching it is kept.
         let rows = "\
-1,0,0,0.0,0.5,1,1,1,0,0,0
-1,1,0,9.0,9.5,0,1,1,0,0,0
-1,0,1,1.0,1.5,0,1,0.5,1,0,0
-1,1,1,8.0,8.5,1,1,1,0,0,1
-1,0,2,2.0,2.5,1,0,0,0,1,0
-1,0,0,3.0,3.5,0,1,1,0,0,0
+1,0,0,0.0,0.5,1,1,1,0,0,0,0,
+1,1,0,9.0,9.5,0,1,1,0,0,0,0,
+1,2,0,7.0,7.5,0,1,1,0,0,0,0,
+1,0,1,1.0,1.5,0,1,0.5,1,0,0,0,
+1,1,1,8.0,8.5,1,1,1,0,0,1,0,
+1,2,1,6.0,6.5,0,1,1,0,0,0,1,0.5
+1,0,2,2.0,2.5,1,0,0,0,1,0,0,
+1,2,2,5.0,5.5,0,1,1,0,1,0,0,
+1,0,0,3.0,3.5,0,1,1,0,0,0,0,
 ";
         std::fs::write(
             dir.path().join("session-000001.csv"),
@@ -268,6 +295,7 @@ mod tests {
                 (1.0, 2.0, false, false),
                 (2.0, 2.0, true, false),
                 (9.0, 8.0, false, true),
+                (5.0, 5.0, true, false),
             ]
         );
         // r is the clean reward, not r̄.
