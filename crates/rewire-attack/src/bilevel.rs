@@ -87,9 +87,18 @@
 //!   minimum-norm structure (every T crossing then costs c² as much).
 //! - a short warm start: the agent's replay keeps the warm-up's clean rewards.
 //!
-//! Against the real DQN agent on CartPole at ε = 4 this plants the backdoor on 2 of 5 seeds at
-//! the paper's training budget (docs/attack.md). `trigger_feature` (the indicator of T as one
-//! more network input) is an option that did not help there.
+//! Against the real DQN agent on CartPole at ε = 4 this planted the backdoor on 2 of 5 seeds at
+//! the paper's training budget with background updates, and on none of 5 with deterministic
+//! ones (docs/attack.md). `trigger_feature` (the indicator of T as one more network input),
+//! `margin_push = "down"` and `value_clip` are options that did not help there.
+//!
+//! # Prefit
+//!
+//! [`crate::Attacker::prefit`] fits Q̄ offline on a recording (a clean agent's training) before
+//! the first step, in rounds of `prefit_epochs` steps with a frozen target each: TD
+//! evaluation of π† until the fit settles (its rounds are the warm start), Q̄'s output layer
+//! scaled by the shrink c, then poisoning rounds until the fit settles again. Poisoning starts
+//! at the agent's first step, so no clean visit of T enters its replay.
 //!
 //! # Actions
 //!
