@@ -106,7 +106,8 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
         config,
         out: out.clone(),
         programs: programs.clone(),
-        commit: rewire_learner::git_commit(),
+        // The whole workspace's stamp (build.rs), not the learner's alone.
+        commit: Some(env!("REWIRE_RUN_COMMIT").to_string()).filter(|c| c != "unknown"),
         versions: versions(&programs.python),
     });
     let records = schedule(&ctx, plan(&ctx.config), jobs.max(1)).await?;
