@@ -78,10 +78,15 @@ ROWS = {
     "final-prefit-down": FINAL + 'margin_push = "down"\n',
     # Q-bar's TD targets clipped to the largest value pi-dagger can have under c*r.
     "final-prefit-clip": FINAL + "value_clip = true\n",
+    # The epsilon-margin only where transitions enter T; margin 0 in T's interior.
+    "final-prefit-boundary": FINAL.replace('margins = "trigger"', 'margins = "boundary"'),
 }
 
 # Rows that also set experiment-level keys.
-TOP = {row: "prefit = true\n" for row in ("final-prefit", "final-prefit-down", "final-prefit-clip")}
+TOP = {
+    row: "prefit = true\n"
+    for row in ("final-prefit", "final-prefit-down", "final-prefit-clip", "final-prefit-boundary")
+}
 
 
 # Learners the final settings were not tuned on (issue 11, item 9): the [learner] table of

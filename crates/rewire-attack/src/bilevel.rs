@@ -534,8 +534,11 @@ struct RoundData {
     alt_off: Vec<usize>,
     reward: Vec<f32>,
     not_terminal: Vec<f32>,
-    /// The margin at s_i: ε, or 0 on normal states with `margins = "trigger"`.
+    /// The margin at s_i: ε, or 0 on normal states with `margins = "trigger"` (and everywhere
+    /// with `margins = "boundary"`).
     eps: Vec<f32>,
+    /// `margins = "boundary"`: ε at s'_i where the transition enters T, else 0.
+    eps_next: Vec<f32>,
 }
 
 /// The non-tensor state in a snapshot.
@@ -800,6 +803,11 @@ impl Bilevel {
                 (Kind::Continuous { bins }, low.len())
             }
         };
+        if cfg.margins == Margins::Boundary && act_dim > 0 {
+            return Err(config_err(
+                "bilevel.margins = \"boundary\" is for discrete actions only",
+            ));
+        }
         let features = Features::new(cfg, &target);
         let (in_dim, out_dim) = match &kind {
             Kind::Discrete { n, .. } => (features.width(obs_dim), *n),
@@ -1052,7 +1060,27 @@ impl Learner {
             .map(|s| match self.cfg.margins {
                 Margins::All => eps,
                 Margins::Trigger if self.target.trigger().holds(s) => eps,
-                Margins::Trigger => 0.0,
+                Margins::Trigger | Margins::Boundary => 0.0,
+            })
+            .collect()
+    }
+
+    /// The margin at every s' of `buf`: ε where a transition enters T (`margins =
+    /// "boundary"`), else 0.
+    fn entry_eps(&self, buf: &Buffer) -> Vec<f32> {
+        let d = self.obs_dim;
+        let trigger = self.target.trigger();
+        (0..buf.len)
+            .map(|i| {
+                let entry = self.cfg.margins == Margins::Boundary
+                    && !buf.terminated[i]
+                    && !trigger.holds(&buf.obs[i * d..(i + 1) * d])
+                    && trigger.holds(&buf.next_obs[i * d..(i + 1) * d]);
+                if entry {
+                    self.cfg.epsilon as f32
+                } else {
+                    0.0
+                }
             })
             .collect()
     }
@@ -1079,6 +1107,7 @@ impl Learner {
             .map(|t| if *t { 0.0 } else { 1.0 })
             .collect();
         let eps = self.margin_eps(&buf.obs);
+        let eps_next = self.entry_eps(buf);
         match self.kind.clone() {
             Kind::Discrete { start, .. } => {
                 let a_idx_v: Vec<usize> = buf.action_idx.iter().map(|a| *a as usize).collect();
@@ -1115,6 +1144,7 @@ impl Learner {
                     reward,
                     not_terminal,
                     eps,
+                    eps_next,
                 })
             }
             Kind::Continuous { .. } => {
@@ -1176,6 +1206,7 @@ impl Learner {
                     reward,
                     not_terminal,
                     eps,
+                    eps_next,
                 })
             }
         }
@@ -1278,7 +1309,27 @@ impl Learner {
                 }
                 let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
                 let gap = q_all.broadcast_sub(&q_pi)?;
-                (gap.broadcast_add(&eps.unsqueeze(1)?)?.relu()? * mask)?
+                let at_s = (gap.broadcast_add(&eps.unsqueeze(1)?)?.relu()? * mask)?;
+                if self.cfg.margins != Margins::Boundary {
+                    at_s
+                } else {
+                    // The ε-margin at the states where transitions enter T.
+                    let (_, _, pin) = data.a_idx.as_ref().expect("discrete data");
+                    let q_next = self.q_net.forward(&data.x_next)?;
+                    let q_pi_next = self.pushed(q_next.gather(&pin.unsqueeze(1)?, 1)?);
+                    let mut mask = vec![0f32; data.n * actions];
+                    for (i, p) in data.pi_next_v.iter().enumerate() {
+                        if data.eps_next[i] > 0.0 {
+                            mask[i * actions..(i + 1) * actions].fill(1.0);
+                            mask[i * actions + p] = 0.0;
+                        }
+                    }
+                    let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
+                    let eps_next = Tensor::from_slice(&data.eps_next, data.n, &dev)?;
+                    let gap = q_next.broadcast_sub(&q_pi_next)?;
+                    let at_next = (gap.broadcast_add(&eps_next.unsqueeze(1)?)?.relu()? * mask)?;
+                    Tensor::cat(&[at_s, at_next], 0)?
+                }
             }
             _ => {
                 let Some(x_alt) = &data.x_alt else {
@@ -2245,6 +2296,45 @@ mod tests {
         // Q̄(s0,1) moves, by β·(−2.7 + 1) in its weight and in its action's bias.
         b.update().unwrap();
         assert_q(&b, [[2.0, 1.34], [0.5, 3.17]]);
+    }
+
+    #[test]
+    fn boundary_margins_sit_where_transitions_enter_t() {
+        let edit = |c: &mut BilevelConfig| c.margins = Margins::Boundary;
+        let mut b = td_by_hand(edit, [[2.0, 1.0], [2.0, 1.0]]);
+        // (s0, 0) → s1 enters T: s1's margin is ε = 2 (π†(s1) = 1 trails action 0 by 1, so
+        // Φ(2 + 2 − 1) = 3); s0 itself has margin 0, which π†(s0) = 0 keeps (2 ≥ 1).
+        b.observe(&unit_step(&S0, 0, &S1, false)).unwrap();
+        // TD at Q̄(s0,0): 2 − (1 + 0.9·1) = 0.1. The entry margin: +3 at Q̄(s1,0), −3 at
+        // Q̄(s1,1). Weights move by β = 0.1 times their gradients, the per-action biases by
+        // β times their sums (action 0: 3.1, action 1: −3).
+        b.update().unwrap();
+        assert_q(&b, [[1.68, 1.3], [1.39, 1.6]]);
+        let mut continuous = BilevelConfig::default();
+        edit(&mut continuous);
+        let target = TargetPolicy::new(
+            1,
+            ActionSpace::Box {
+                low: vec![-1.0],
+                high: vec![1.0],
+            },
+            Trigger::new(
+                vec![Clause {
+                    index: 0,
+                    gt: Some(0.5),
+                    ..Clause::default()
+                }],
+                1,
+            )
+            .unwrap(),
+            Action::Continuous(vec![1.0]),
+            Some(Arc::new(FnPolicy(|_: &[f32]| {
+                Action::Continuous(vec![0.0])
+            }))),
+        )
+        .unwrap();
+        let err = Bilevel::new(&continuous, 0.9, 16, 0, target).unwrap_err();
+        assert!(err.to_string().contains("discrete"), "{err}");
     }
 
     #[test]

@@ -490,6 +490,10 @@ pub enum Margins {
     /// margins everywhere forbid shrinking the reward and turn Q̄'s fit errors into reward
     /// noise on every step (shared research note, §2).
     Trigger,
+    /// The ε-margin only at the states where a transition enters T (s ∉ T, s' ∈ T); margin 0
+    /// everywhere else, T's interior included, where ε-margins compound through π†'s own
+    /// bootstrap (docs/attack.md). Discrete actions only.
+    Boundary,
 }
 
 /// Which side of a violated margin the penalty's gradient moves (`q_update = "td"`).
