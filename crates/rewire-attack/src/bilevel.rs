@@ -90,7 +90,8 @@
 //! Against the real DQN agent on CartPole at ε = 4 this planted the backdoor on 2 of 5 seeds at
 //! the paper's training budget with background updates, and on none of 5 with deterministic
 //! ones (docs/attack.md). `trigger_feature` (the indicator of T as one more network input),
-//! `margin_push = "down"`, `value_clip` and `margins = "boundary"` are options that did not plant it reliably there (the last keeps the budget small at ε = 4).
+//! `margin_push = "down"`, `value_clip` and `margins = "boundary"` are options that did not
+//! plant it reliably there (the last keeps the budget small at ε = 4).
 //!
 //! # Prefit
 //!
