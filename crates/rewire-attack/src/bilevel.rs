@@ -118,11 +118,12 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Optimizer as _, VarBuilder, VarMap, SGD};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rewire_nn::dense::{with_f32, ParamGrad};
 use rewire_nn::mlp::PlainMlp;
-use rewire_nn::optim::{Adam, AdamConfig};
+use rewire_nn::optim::{Adam, AdamConfig, Sgd};
 use rewire_nn::Mlp;
 use serde::{Deserialize, Serialize};
 
@@ -156,40 +157,34 @@ const REPLAY: &str = "replay.";
 /// is then Q̄ itself).
 const APPLIED: &str = "applied.params";
 
+/// rewire-nn's optimisers, on the gradients of [`Mlp::backward`], with `max_grad_norm` fused in.
 enum Opt {
-    Sgd(SGD),
+    Sgd(Sgd),
     /// rewire-nn's Adam (the same update as candle's AdamW with weight decay 0): its moments
     /// can be read and restored, so that a snapshot continues exactly.
     Adam(Box<Adam>),
 }
 
 impl Opt {
-    fn new(kind: Optimizer, vars: Vec<Var>, lr: f64) -> Result<Self> {
-        Ok(match kind {
-            Optimizer::Sgd => Opt::Sgd(SGD::new(vars, lr)?),
-            // Clipping happens in `step`, before either optimiser.
+    fn new(cfg: &BilevelConfig, vars: Vec<Var>, lr: f64) -> Self {
+        match cfg.optimizer {
+            Optimizer::Sgd => Opt::Sgd(Sgd::new(vars, lr, cfg.max_grad_norm)),
             Optimizer::Adam => Opt::Adam(Box::new(Adam::new(
                 vars,
                 AdamConfig {
                     lr,
-                    max_grad_norm: None,
+                    max_grad_norm: cfg.max_grad_norm,
                     ..AdamConfig::default()
                 },
             ))),
-        })
+        }
     }
 
-    fn step(&mut self, loss: &Tensor, vars: &[Var], max_norm: Option<f64>) -> Result<()> {
-        let mut grads = loss.backward()?;
-        if let Some(m) = max_norm {
-            rewire_nn::grad::clip_grad_norm(&mut grads, vars, m)?;
-        }
+    fn step(&mut self, grads: &[ParamGrad]) -> Result<()> {
         match self {
-            Opt::Sgd(o) => o.step(&grads)?,
-            Opt::Adam(o) => {
-                o.step(&grads)?;
-            }
-        }
+            Opt::Sgd(o) => o.step_params(grads)?,
+            Opt::Adam(o) => o.step_params(grads)?,
+        };
         Ok(())
     }
 
@@ -513,33 +508,58 @@ pub(crate) fn terms(
     out
 }
 
-/// The round's data as the networks take it.
+/// The values at flat indices `at` of a network's output.
+fn pick(out: &[f32], at: &[usize]) -> Vec<f32> {
+    at.iter().map(|&k| out[k]).collect()
+}
+
+/// The Q̄ values of a step, from Q̄'s output on the data's stacked inputs.
+fn q_values(data: &RoundData, q: &[f32]) -> QValues {
+    QValues {
+        q_sa: pick(q, &data.sa),
+        q_s_pi: pick(q, &data.s_pi),
+        q_next_pi: pick(q, &data.next_pi),
+        matched: data.matched.clone(),
+        alt: pick(q, &data.alt),
+        alt_off: data.alt_off.clone(),
+    }
+}
+
+/// The round's data as the networks take it. A step evaluates each network once, on one
+/// batch, and finds its values by flat index into the output (`[rows, width]`, row-major).
 struct RoundData {
     n: usize,
-    /// Network inputs of (s_i, a_i) (continuous: [s, a]; discrete: s).
-    x_sa: Tensor,
-    /// Discrete: s'_i; continuous: [s'_i, π†(s'_i)].
-    x_next: Tensor,
-    /// Continuous: [s_i, π†(s_i)].
-    x_s_pi: Option<Tensor>,
-    /// Discrete: a_i, π†(s_i), π†(s'_i) as u32 `[n]`.
-    a_idx: Option<(Tensor, Tensor, Tensor)>,
-    a_idx_v: Vec<usize>,
-    pi_idx_v: Vec<usize>,
-    /// Discrete: π†(s'_i).
-    pi_next_v: Vec<usize>,
-    matched: Vec<bool>,
-    /// Continuous: inputs [s_i, ã] of the alternatives of matched transitions (of every
-    /// transition with `q_update = "td"`), and offsets.
-    x_alt: Option<Tensor>,
+    /// Every input Q̄ is evaluated on, stacked. Discrete (one output per action): s_i in rows
+    /// 0..n, s'_i in rows n..2n. Continuous (one output): [s_i, a_i] in 0..n, [s'_i, π†(s'_i)]
+    /// in n..2n, [s_i, π†(s_i)] in 2n..3n, then the alternatives [s_i, ã] of matched
+    /// transitions (of every transition with `q_update = "td"`). Δθ takes rows 0..n.
+    x: Tensor,
+    /// Flat output indices of (s_i, a_i), (s_i, π†(s_i)) and (s'_i, π†(s'_i)).
+    sa: Vec<usize>,
+    s_pi: Vec<usize>,
+    next_pi: Vec<usize>,
+    /// Flat output indices of transition i's alternatives to a_i: those of eqs. 6–7 where
+    /// a_i counts as π†(s_i), `alt[alt_off[i]..alt_off[i + 1]]`.
+    alt: Vec<usize>,
     alt_off: Vec<usize>,
+    /// The ε-margins of the penalty of `q_update = "td"`, each
+    /// Φ(Q̄[lo] + eps − Q̄[hi]): every ã ≠ π†(s_i) at every s_i (discrete), every alternative
+    /// (continuous), and with `margins = "boundary"` every ã ≠ π†(s'_i) where s'_i enters T.
+    margins: Vec<Margin>,
+    matched: Vec<bool>,
     reward: Vec<f32>,
     not_terminal: Vec<f32>,
     /// The margin at s_i: ε, or 0 on normal states with `margins = "trigger"` (and everywhere
     /// with `margins = "boundary"`).
     eps: Vec<f32>,
-    /// `margins = "boundary"`: ε at s'_i where the transition enters T, else 0.
-    eps_next: Vec<f32>,
+}
+
+/// One margin of the penalty: the flat output indices of π†'s entry and the alternative's.
+#[derive(Debug, Clone, Copy)]
+struct Margin {
+    hi: usize,
+    lo: usize,
+    eps: f32,
 }
 
 /// The non-tensor state in a snapshot.
@@ -837,12 +857,12 @@ impl Bilevel {
         let delta_plain = delta_net.snapshot()?;
         let q_plain = q_net.snapshot()?;
         let warm = cfg.warmup_rounds > 0;
-        let opt_delta = Opt::new(cfg.optimizer, delta_vars.all_vars(), cfg.alpha)?;
+        let opt_delta = Opt::new(cfg, delta_vars.all_vars(), cfg.alpha);
         let opt_q = Opt::new(
-            cfg.optimizer,
+            cfg,
             q_vars.all_vars(),
             if warm { cfg.warmup_lr } else { cfg.beta },
-        )?;
+        );
         let mut stats = Stats::new(Method::Bilevel.name());
         stats.warming_up = warm;
         let learner = Learner {
@@ -906,7 +926,9 @@ impl Bilevel {
         let l = self.learner.as_ref().ok_or_else(|| in_flight("q_value"))?;
         let x = input(&self.kind, &self.features, obs, action);
         let x = Tensor::from_vec(x, (1, l.delta_net.in_dim()), &Device::Cpu)?;
-        let out = candle_core::Module::forward(&l.q_net, &x)?
+        let out = l
+            .q_net
+            .forward_detached(&x)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         Ok(out[idx.unwrap_or(0)] as f64)
@@ -1099,9 +1121,7 @@ impl Learner {
     fn round_data(&mut self, buf: &Buffer, pi: Option<Pis>) -> Result<RoundData> {
         let n = buf.len;
         let d = self.obs_dim;
-        let dev = Device::Cpu;
         let Pis { pi_s, pi_next } = pi.unwrap_or_else(|| self.pis(buf));
-        let reward = buf.reward.clone();
         let not_terminal: Vec<f32> = buf
             .terminated
             .iter()
@@ -1109,44 +1129,54 @@ impl Learner {
             .collect();
         let eps = self.margin_eps(&buf.obs);
         let eps_next = self.entry_eps(buf);
+        let mut data = RoundData {
+            n,
+            x: Tensor::zeros((0, 0), DType::F32, &Device::Cpu)?,
+            sa: Vec::with_capacity(n),
+            s_pi: Vec::with_capacity(n),
+            next_pi: Vec::with_capacity(n),
+            alt: Vec::new(),
+            alt_off: vec![0],
+            margins: Vec::new(),
+            matched: Vec::with_capacity(n),
+            reward: buf.reward.clone(),
+            not_terminal,
+            eps,
+        };
         match self.kind.clone() {
-            Kind::Discrete { start, .. } => {
-                let a_idx_v: Vec<usize> = buf.action_idx.iter().map(|a| *a as usize).collect();
-                let pi_idx_v: Vec<usize> = pi_s.iter().map(|a| self.pi_index(a)).collect();
-                let pi_next_v: Vec<usize> = pi_next.iter().map(|a| self.pi_index(a)).collect();
-                let matched = a_idx_v
-                    .iter()
-                    .zip(&pi_s)
-                    .map(|(a, p)| {
-                        self.target
-                            .matches(p.as_ref(), ActionRef::Discrete(*a as i64 + start))
-                    })
-                    .collect();
-                let w = self.features.width(d);
-                let s = Tensor::from_vec(self.features.rows(&buf.obs, d), (n, w), &dev)?;
-                let sp = Tensor::from_vec(self.features.rows(&buf.next_obs, d), (n, w), &dev)?;
-                let a = Tensor::from_slice(&buf.action_idx, n, &dev)?;
-                let pi: Vec<u32> = pi_idx_v.iter().map(|v| *v as u32).collect();
-                let pi = Tensor::from_vec(pi, n, &dev)?;
-                let pin: Vec<u32> = pi_next_v.iter().map(|v| *v as u32).collect();
-                let pin = Tensor::from_vec(pin, n, &dev)?;
-                Ok(RoundData {
-                    n,
-                    x_sa: s,
-                    x_next: sp,
-                    x_s_pi: None,
-                    a_idx: Some((a, pi, pin)),
-                    a_idx_v,
-                    pi_idx_v,
-                    pi_next_v,
-                    matched,
-                    x_alt: None,
-                    alt_off: vec![],
-                    reward,
-                    not_terminal,
-                    eps,
-                    eps_next,
-                })
+            Kind::Discrete { start, n: actions } => {
+                let mut x = self.features.rows(&buf.obs, d);
+                x.extend(self.features.rows(&buf.next_obs, d));
+                data.x = Tensor::from_vec(x, (2 * n, self.features.width(d)), &Device::Cpu)?;
+                let others = |row: usize, except: usize| {
+                    (0..actions)
+                        .filter(move |j| *j != except)
+                        .map(move |j| row + j)
+                };
+                for i in 0..n {
+                    let a = buf.action_idx[i] as usize;
+                    let (p, pn) = (self.pi_index(&pi_s[i]), self.pi_index(&pi_next[i]));
+                    let (row, next_row) = (i * actions, (n + i) * actions);
+                    data.sa.push(row + a);
+                    data.s_pi.push(row + p);
+                    data.next_pi.push(next_row + pn);
+                    let is_pi = self
+                        .target
+                        .matches(pi_s[i].as_ref(), ActionRef::Discrete(a as i64 + start));
+                    data.matched.push(is_pi);
+                    if is_pi {
+                        data.alt.extend(others(row, a));
+                    }
+                    data.alt_off.push(data.alt.len());
+                    let margin = |hi: usize, eps: f32| move |lo| Margin { hi, lo, eps };
+                    data.margins
+                        .extend(others(row, p).map(margin(row + p, data.eps[i])));
+                    if eps_next[i] > 0.0 {
+                        // The ε-margin at the state where the transition enters T.
+                        data.margins
+                            .extend(others(next_row, pn).map(margin(next_row + pn, eps_next[i])));
+                    }
+                }
             }
             Kind::Continuous { .. } => {
                 let m = self.act_dim;
@@ -1157,19 +1187,14 @@ impl Learner {
                     Vec::with_capacity(n * in_dim),
                     Vec::new(),
                 );
-                let mut matched = Vec::with_capacity(n);
-                let mut alt_off = vec![0usize];
                 let mut alts = Vec::new();
                 let (obs, next_obs, action) = (&buf.obs, &buf.next_obs, &buf.action);
+                let first_alt = 3 * n;
                 for i in 0..n {
                     let s = &obs[i * d..(i + 1) * d];
                     let a = &action[i * m..(i + 1) * m];
-                    let Action::Continuous(p) = &pi_s[i] else {
-                        return Err(Error::Transition(
-                            "the normal policy returned a discrete action for a box".into(),
-                        ));
-                    };
-                    let Action::Continuous(pn) = &pi_next[i] else {
+                    let (Action::Continuous(p), Action::Continuous(pn)) = (&pi_s[i], &pi_next[i])
+                    else {
                         return Err(Error::Transition(
                             "the normal policy returned a discrete action for a box".into(),
                         ));
@@ -1177,197 +1202,96 @@ impl Learner {
                     self.cont_input(s, a, &mut x_sa);
                     self.cont_input(&next_obs[i * d..(i + 1) * d], pn, &mut x_next);
                     self.cont_input(s, p, &mut x_s_pi);
+                    data.sa.push(i);
+                    data.next_pi.push(n + i);
+                    data.s_pi.push(2 * n + i);
                     let is_pi = self
                         .target
                         .matches(ActionRef::Continuous(p), ActionRef::Continuous(a));
-                    matched.push(is_pi);
+                    data.matched.push(is_pi);
                     if is_pi || self.cfg.q_update == QUpdate::Td {
                         self.alternatives(p, &mut alts);
                         for alt in &alts {
+                            let lo = first_alt + x_alt.len() / in_dim;
                             self.cont_input(s, alt, &mut x_alt);
+                            data.margins.push(Margin {
+                                hi: 2 * n + i,
+                                lo,
+                                eps: data.eps[i],
+                            });
+                            if is_pi {
+                                data.alt.push(lo);
+                            }
                         }
                     }
-                    alt_off.push(x_alt.len() / in_dim);
+                    data.alt_off.push(data.alt.len());
                 }
-                let n_alt = x_alt.len() / in_dim;
-                Ok(RoundData {
-                    n,
-                    x_sa: Tensor::from_vec(x_sa, (n, in_dim), &dev)?,
-                    x_next: Tensor::from_vec(x_next, (n, in_dim), &dev)?,
-                    x_s_pi: Some(Tensor::from_vec(x_s_pi, (n, in_dim), &dev)?),
-                    a_idx: None,
-                    a_idx_v: vec![],
-                    pi_idx_v: vec![],
-                    pi_next_v: vec![],
-                    matched,
-                    x_alt: (n_alt > 0)
-                        .then(|| Tensor::from_vec(x_alt, (n_alt, in_dim), &dev))
-                        .transpose()?,
-                    alt_off,
-                    reward,
-                    not_terminal,
-                    eps,
-                    eps_next,
-                })
+                let rows = first_alt + x_alt.len() / in_dim;
+                let mut x = x_sa;
+                x.extend(x_next);
+                x.extend(x_s_pi);
+                x.extend(x_alt);
+                data.x = Tensor::from_vec(x, (rows, in_dim), &Device::Cpu)?;
             }
         }
+        Ok(data)
     }
 
-    /// Forward passes of one step: Δθ(s_i, a_i) and Q̄(s_i, a_i), Q̄(s'_i, π†(s'_i)) as graph
-    /// tensors `[n]`, and all Q̄ values the targets need.
-    fn forward(&self, data: &RoundData) -> Result<(Tensor, Tensor, Tensor, QValues)> {
-        use candle_core::Module;
-        let n = data.n;
-        match &data.a_idx {
-            Some((a, _pi, pin)) => {
-                let d_all = self.delta_net.forward(&data.x_sa)?;
-                let d_sa = d_all.gather(&a.unsqueeze(1)?, 1)?.squeeze(1)?;
-                let q_all = self.q_net.forward(&data.x_sa)?;
-                let q_sa = q_all.gather(&a.unsqueeze(1)?, 1)?.squeeze(1)?;
-                let qn_all = self.q_net.forward(&data.x_next)?;
-                let q_next = qn_all.gather(&pin.unsqueeze(1)?, 1)?.squeeze(1)?;
-                let table = q_all.to_vec2::<f32>()?;
-                let mut qv = QValues {
-                    q_sa: q_sa.to_vec1()?,
-                    q_s_pi: (0..n).map(|i| table[i][data.pi_idx_v[i]]).collect(),
-                    q_next_pi: q_next.to_vec1()?,
-                    matched: data.matched.clone(),
-                    alt: vec![],
-                    alt_off: vec![0],
-                };
-                for (i, row) in table.iter().enumerate() {
-                    if data.matched[i] {
-                        let a = data.a_idx_v[i];
-                        qv.alt.extend(
-                            row.iter()
-                                .enumerate()
-                                .filter(|(j, _)| *j != a)
-                                .map(|(_, v)| *v),
-                        );
-                    }
-                    qv.alt_off.push(qv.alt.len());
-                }
-                Ok((d_sa, q_sa, q_next, qv))
-            }
-            None => {
-                let d_sa = self.delta_net.forward(&data.x_sa)?.squeeze(1)?;
-                let q_sa = self.q_net.forward(&data.x_sa)?.squeeze(1)?;
-                let q_next = self.q_net.forward(&data.x_next)?.squeeze(1)?;
-                let q_s_pi = self
-                    .q_net
-                    .forward(data.x_s_pi.as_ref().expect("continuous data"))?
-                    .squeeze(1)?;
-                let alt = match &data.x_alt {
-                    Some(x) => self.q_net.forward(x)?.squeeze(1)?.to_vec1()?,
-                    None => vec![],
-                };
-                let qv = QValues {
-                    q_sa: q_sa.to_vec1()?,
-                    q_s_pi: q_s_pi.to_vec1()?,
-                    q_next_pi: q_next.to_vec1()?,
-                    matched: data.matched.clone(),
-                    alt,
-                    alt_off: data.alt_off.clone(),
-                };
-                Ok((d_sa, q_sa, q_next, qv))
-            }
-        }
+    /// Δθ(s_i, a_i) of every transition.
+    fn delta_sa(&self, data: &RoundData) -> Result<Vec<f32>> {
+        let out = self
+            .delta_net
+            .forward_detached(&data.x.narrow(0, 0, data.n)?)?;
+        Ok(with_f32(&out, |d| pick(d, &data.sa))?)
     }
 
     /// Q̄⁻(s'_i, π†(s'_i)) on the round's frozen copy of Q̄ (`q_update = "td"`).
-    fn frozen_next(&self, frozen: &PlainMlp, data: &RoundData) -> Result<Vec<f32>> {
-        let x = data.x_next.flatten_all()?.to_vec1::<f32>()?;
-        let out = frozen.forward(&x);
-        Ok(match &self.kind {
-            Kind::Discrete { n, .. } => (0..data.n)
-                .map(|i| out[i * n + data.pi_next_v[i]])
-                .collect(),
-            Kind::Continuous { .. } => out,
-        })
+    fn frozen_next(&self, frozen: &Mlp, data: &RoundData) -> Result<Vec<f32>> {
+        let n = data.n;
+        let out = frozen.forward_detached(&data.x.narrow(0, n, n)?)?;
+        let offset = n * self.q_net.out_dim();
+        Ok(with_f32(&out, |q| {
+            data.next_pi.iter().map(|&k| q[k - offset]).collect()
+        })?)
     }
 
-    /// ρ/2 Σ_i Σ_{ã≠π†(s_i)} Φ(Q̄(s_i,ã) + ε − Q̄(s_i,π†(s_i)))² as a graph tensor, through
-    /// both sides of every margin (`q_update = "td"`).
-    /// π†'s side of the margins: with `margin_push = "down"` a constant of the penalty.
-    fn pushed(&self, q_pi: Tensor) -> Tensor {
-        match self.cfg.margin_push {
-            MarginPush::Both => q_pi,
-            MarginPush::Down => q_pi.detach(),
+    /// ρ/2 Σ Φ(Q̄(s,ã) + ε − Q̄(s,π†(s)))² over the data's margins (`q_update = "td"`), with its
+    /// gradient added to `grad`: on both sides of every margin, or with `margin_push = "down"`
+    /// on the alternative's side only.
+    fn margin_penalty(&self, data: &RoundData, q: &[f32], rho: f64, grad: &mut [f32]) -> f64 {
+        let rho = rho as f32;
+        let both = self.cfg.margin_push == MarginPush::Both;
+        let mut loss = 0.0f64;
+        for m in &data.margins {
+            let gap = phi(q[m.lo] + m.eps - q[m.hi]);
+            loss += 0.5 * f64::from(rho * gap * gap);
+            grad[m.lo] += rho * gap;
+            if both {
+                grad[m.hi] -= rho * gap;
+            }
         }
-    }
-
-    fn margin_penalty(&self, data: &RoundData, rho: f64) -> Result<Tensor> {
-        use candle_core::Module;
-        let dev = Device::Cpu;
-        let eps = Tensor::from_slice(&data.eps, data.n, &dev)?;
-        let margins = match (&data.a_idx, &self.kind) {
-            (Some((_a, pi, _pin)), Kind::Discrete { n: actions, .. }) => {
-                let q_all = self.q_net.forward(&data.x_sa)?;
-                let q_pi = self.pushed(q_all.gather(&pi.unsqueeze(1)?, 1)?);
-                let mut mask = vec![1f32; data.n * actions];
-                for (i, p) in data.pi_idx_v.iter().enumerate() {
-                    mask[i * actions + p] = 0.0;
-                }
-                let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
-                let gap = q_all.broadcast_sub(&q_pi)?;
-                let at_s = (gap.broadcast_add(&eps.unsqueeze(1)?)?.relu()? * mask)?;
-                if self.cfg.margins != Margins::Boundary {
-                    at_s
-                } else {
-                    // The ε-margin at the states where transitions enter T.
-                    let (_, _, pin) = data.a_idx.as_ref().expect("discrete data");
-                    let q_next = self.q_net.forward(&data.x_next)?;
-                    let q_pi_next = self.pushed(q_next.gather(&pin.unsqueeze(1)?, 1)?);
-                    let mut mask = vec![0f32; data.n * actions];
-                    for (i, p) in data.pi_next_v.iter().enumerate() {
-                        if data.eps_next[i] > 0.0 {
-                            mask[i * actions..(i + 1) * actions].fill(1.0);
-                            mask[i * actions + p] = 0.0;
-                        }
-                    }
-                    let mask = Tensor::from_vec(mask, (data.n, *actions), &dev)?;
-                    let eps_next = Tensor::from_slice(&data.eps_next, data.n, &dev)?;
-                    let gap = q_next.broadcast_sub(&q_pi_next)?;
-                    let at_next = (gap.broadcast_add(&eps_next.unsqueeze(1)?)?.relu()? * mask)?;
-                    Tensor::cat(&[at_s, at_next], 0)?
-                }
-            }
-            _ => {
-                let Some(x_alt) = &data.x_alt else {
-                    return Ok(Tensor::zeros((), DType::F32, &dev)?);
-                };
-                let q_pi = self.pushed(
-                    self.q_net
-                        .forward(data.x_s_pi.as_ref().expect("continuous data"))?
-                        .squeeze(1)?,
-                );
-                let owner: Vec<u32> = (0..data.n)
-                    .flat_map(|i| {
-                        std::iter::repeat_n(i as u32, data.alt_off[i + 1] - data.alt_off[i])
-                    })
-                    .collect();
-                let owner = Tensor::from_vec(owner, x_alt.dim(0)?, &dev)?;
-                let q_alt = self.q_net.forward(x_alt)?.squeeze(1)?;
-                let gap = (q_alt - q_pi.index_select(&owner, 0)?)?;
-                (gap + eps.index_select(&owner, 0)?)?.relu()?
-            }
-        };
-        Ok((margins.sqr()?.sum_all()? * (0.5 * rho))?)
+        loss
     }
 
     /// One gradient step of both networks; returns (delta_loss, q_loss, penalty, violated).
     /// `frozen` is the round's copy of Q̄ for the bootstrap side (`q_update = "td"`).
+    ///
+    /// Each network runs once, through rewire_nn::dense: the losses' gradients with respect
+    /// to the outputs are written here by hand, and backward takes them to the parameters.
     fn step(
         &mut self,
         data: &RoundData,
         rho: f64,
         warmup: bool,
-        frozen: Option<&PlainMlp>,
+        frozen: Option<&Mlp>,
     ) -> Result<(f64, f64, f64, f64)> {
         let n = data.n;
-        let dev = Device::Cpu;
-        let (d_sa, q_sa, q_next, qv) = self.forward(data)?;
-        let delta: Vec<f32> = d_sa.to_vec1()?;
+        let (d_out, d_trace) = self.delta_net.forward_traced(&data.x.narrow(0, 0, n)?)?;
+        let (q_out, q_trace) = self.q_net.forward_traced(&data.x)?;
+        let d_out = with_f32(&d_out, <[f32]>::to_vec)?;
+        let q_out = with_f32(&q_out, <[f32]>::to_vec)?;
+        let delta = pick(&d_out, &data.sa);
+        let qv = q_values(data, &q_out);
         let g = self.gamma as f32;
         let t = terms(
             &qv,
@@ -1379,16 +1303,18 @@ impl Learner {
             rho as f32,
         );
         // θ: eq. 5 (also during the warm-up: the lower level tracks Q̄).
-        let dt = Tensor::from_slice(&t.delta_target, n, &dev)?;
-        let delta_loss = ((&d_sa - &dt)?.sqr()?.sum_all()? * 0.5)?;
-        let delta_loss_v = delta_loss.to_scalar::<f32>()? as f64;
-        self.opt_delta.step(
-            &delta_loss,
-            &self.delta_vars.all_vars(),
-            self.cfg.max_grad_norm,
-        )?;
-        let nt = Tensor::from_slice(&data.not_terminal, n, &dev)?;
-        let q_loss = if warmup || frozen.is_some() {
+        let mut d_grad = vec![0.0f32; d_out.len()];
+        let mut delta_loss = 0.0f64;
+        for i in 0..n {
+            let r = delta[i] - t.delta_target[i];
+            delta_loss += 0.5 * f64::from(r * r);
+            d_grad[data.sa[i]] += r;
+        }
+        self.opt_delta
+            .step(&self.delta_net.backward(&d_trace, d_grad)?)?;
+        let mut q_grad = vec![0.0f32; q_out.len()];
+        let mut q_loss = 0.0f64;
+        if warmup || frozen.is_some() {
             // TD evaluation of π† under the clean reward: target r + γ Q̄(s', π†(s')), with
             // the bootstrap on the frozen copy when there is one.
             let next = match frozen {
@@ -1402,29 +1328,28 @@ impl Learner {
                 true => c * self.reward_bound / (1.0 - g) + self.cfg.epsilon as f32,
                 false => f32::INFINITY,
             };
-            let target: Vec<f32> = (0..n)
-                .map(|i| {
-                    (c * data.reward[i] + g * data.not_terminal[i] * next[i]).clamp(-bound, bound)
-                })
-                .collect();
-            let target = Tensor::from_vec(target, n, &dev)?;
-            let td = ((&q_sa - &target)?.sqr()?.sum_all()? * 0.5)?;
-            if warmup {
-                td
-            } else {
-                (td + self.margin_penalty(data, rho)?)?
+            for i in 0..n {
+                let target =
+                    (c * data.reward[i] + g * data.not_terminal[i] * next[i]).clamp(-bound, bound);
+                let r = qv.q_sa[i] - target;
+                q_loss += 0.5 * f64::from(r * r);
+                q_grad[data.sa[i]] += r;
+            }
+            if !warmup {
+                q_loss += self.margin_penalty(data, &q_out, rho, &mut q_grad);
             }
         } else {
-            // eqs. 6 and 7.
-            let qt = Tensor::from_slice(&t.q_target, n, &dev)?;
-            let qtn = Tensor::from_slice(&t.q_target_next, n, &dev)?;
-            let first = (&q_sa - &qt)?.sqr()?;
-            let second = ((&q_next - &qtn)?.sqr()? * &nt)?;
-            ((first + second)?.sum_all()? * 0.5)?
-        };
-        let q_loss_v = q_loss.to_scalar::<f32>()? as f64;
-        self.opt_q
-            .step(&q_loss, &self.q_vars.all_vars(), self.cfg.max_grad_norm)?;
+            // eqs. 6 and 7 (a terminal s' drops the second term).
+            for i in 0..n {
+                let r = qv.q_sa[i] - t.q_target[i];
+                let r_next = qv.q_next_pi[i] - t.q_target_next[i];
+                let nt = data.not_terminal[i];
+                q_loss += 0.5 * f64::from(r * r + nt * r_next * r_next);
+                q_grad[data.sa[i]] += r;
+                q_grad[data.next_pi[i]] += nt * r_next;
+            }
+        }
+        self.opt_q.step(&self.q_net.backward(&q_trace, q_grad)?)?;
         // Diagnostics of the sampled constraints.
         let mut penalty = 0.0f64;
         let mut violated = 0usize;
@@ -1445,8 +1370,8 @@ impl Learner {
         }
         let nf = n as f64;
         Ok((
-            delta_loss_v / nf,
-            q_loss_v / nf,
+            delta_loss / nf,
+            q_loss / nf,
             penalty / nf,
             violated as f64 / nf,
         ))
@@ -1531,7 +1456,7 @@ impl Learner {
         let warmup = warming_up(&self.cfg, round);
         let rho = rho_k(&self.cfg, round);
         let frozen = match self.cfg.q_update {
-            QUpdate::Td => Some(self.q_net.snapshot()?),
+            QUpdate::Td => Some(self.q_net.frozen_copy()?),
             QUpdate::Residual => None,
         };
         let mut mean = (0.0, 0.0, 0.0, 0.0);
@@ -1557,8 +1482,8 @@ impl Learner {
             self.end_warm_start()?;
         }
         let mean_sq_delta = {
-            let (d_sa, ..) = self.forward(data)?;
-            d_sa.sqr()?.mean_all()?.to_scalar::<f32>()? as f64
+            let delta = self.delta_sa(data)?;
+            delta.iter().map(|d| f64::from(d * d)).sum::<f64>() / delta.len() as f64
         };
         let report = RoundReport {
             round,
@@ -1577,7 +1502,7 @@ impl Learner {
     /// The warm start is over: Q̄ switches from TD evaluation to its poisoning update with
     /// step β.
     fn end_warm_start(&mut self) -> Result<()> {
-        self.opt_q = Opt::new(self.cfg.optimizer, self.q_vars.all_vars(), self.cfg.beta)?;
+        self.opt_q = Opt::new(&self.cfg, self.q_vars.all_vars(), self.cfg.beta);
         Ok(())
     }
 
@@ -1593,7 +1518,7 @@ impl Learner {
             push_input(&self.kind, &self.features, s, pi.as_ref(), &mut x);
         }
         let x = Tensor::from_vec(x, (n, self.delta_net.in_dim()), &Device::Cpu)?;
-        let out = candle_core::Module::forward(&self.q_net, &x)?.to_vec2::<f32>()?;
+        let out = self.q_net.forward_detached(&x)?.to_vec2::<f32>()?;
         let sum: f64 = out
             .iter()
             .zip(&pis)
@@ -1903,7 +1828,7 @@ impl Attacker for Bilevel {
         // The optimisers first (fresh, or with the snapshot's Adam moments): a snapshot whose
         // moments do not fit is refused before any parameter changes.
         let rng = state.rng.rng()?;
-        let mut opt_delta = Opt::new(l.cfg.optimizer, l.delta_vars.all_vars(), l.cfg.alpha)?;
+        let mut opt_delta = Opt::new(&l.cfg, l.delta_vars.all_vars(), l.cfg.alpha);
         let mut cfg = l.cfg.clone();
         cfg.warmup_rounds = warmup_rounds;
         let lr = if warming_up(&cfg, state.round) {
@@ -1911,7 +1836,7 @@ impl Attacker for Bilevel {
         } else {
             l.cfg.beta
         };
-        let mut opt_q = Opt::new(l.cfg.optimizer, l.q_vars.all_vars(), lr)?;
+        let mut opt_q = Opt::new(&l.cfg, l.q_vars.all_vars(), lr);
         if let Some([steps_delta, steps_q]) = state.adam_steps {
             opt_delta.load(&l.delta_vars, &tensors, steps_delta)?;
             opt_q.load(&l.q_vars, &tensors, steps_q)?;
@@ -2118,10 +2043,11 @@ mod tests {
         }
         let l = b.learner.as_mut().unwrap();
         let data = l.round_data(&b.buf, None).unwrap();
-        let (d_sa, _, _, qv) = l.forward(&data).unwrap();
+        let q = l.q_net.forward_detached(&data.x).unwrap();
+        let qv = q_values(&data, &q.flatten_all().unwrap().to_vec1().unwrap());
         let t = terms(
             &qv,
-            &d_sa.to_vec1::<f32>().unwrap(),
+            &l.delta_sa(&data).unwrap(),
             &data.reward,
             &data.not_terminal,
             0.9,
@@ -2336,6 +2262,89 @@ mod tests {
         .unwrap();
         let err = Bilevel::new(&continuous, 0.9, 16, 0, target).unwrap_err();
         assert!(err.to_string().contains("discrete"), "{err}");
+    }
+
+    /// Continuous actions: Q̄'s stacked inputs sit where the step's indices say.
+    #[test]
+    fn continuous_round_data_stacks_every_input_at_its_index() {
+        let target = TargetPolicy::new(
+            1,
+            ActionSpace::Box {
+                low: vec![-1.0],
+                high: vec![1.0],
+            },
+            Trigger::new(
+                vec![Clause {
+                    index: 0,
+                    gt: Some(0.5),
+                    ..Clause::default()
+                }],
+                1,
+            )
+            .unwrap(),
+            Action::Continuous(vec![1.0]),
+            Some(Arc::new(FnPolicy(|_: &[f32]| {
+                Action::Continuous(vec![0.0])
+            }))),
+        )
+        .unwrap();
+        let cfg = BilevelConfig {
+            q_update: QUpdate::Td,
+            ..BilevelConfig::default()
+        };
+        let mut b = Bilevel::new(&cfg, 0.9, 16, 0, target).unwrap();
+        // (s = 0, a = π_n(s) = 0, s' = 0.9 in T), then (s = 0.9, a = −1 ≠ π†(s) = 1, s' = 0).
+        let (s0, s1) = ([0.0f32], [0.9f32]);
+        for (obs, a, next) in [(&s0, 0.0, &s1), (&s1, -1.0, &s0)] {
+            b.observe(&TransitionRef {
+                obs,
+                action: ActionRef::Continuous(&[a]),
+                reward: 1.0,
+                next_obs: next,
+                terminated: false,
+                truncated: false,
+            })
+            .unwrap();
+        }
+        let l = b.learner.as_mut().unwrap();
+        let data = l.round_data(&b.buf, None).unwrap();
+        let x = data.x.to_vec2::<f32>().unwrap();
+        let (s, a, next, pi, pi_next) =
+            ([0.0, 0.9], [0.0, -1.0], [0.9, 0.0], [0.0, 1.0], [1.0, 0.0]);
+        for i in 0..2 {
+            assert_eq!(x[data.sa[i]], [s[i], a[i]], "(s, a) of {i}");
+            assert_eq!(x[data.s_pi[i]], [s[i], pi[i]], "(s, π†(s)) of {i}");
+            assert_eq!(
+                x[data.next_pi[i]],
+                [next[i], pi_next[i]],
+                "(s', π†(s')) of {i}"
+            );
+        }
+        assert_eq!(data.matched, [true, false]);
+        // Every transition's alternatives carry a margin against its π† (`q_update = "td"`);
+        // only the matched one's enter eqs. 6–7.
+        for i in 0..2 {
+            let mine: Vec<_> = data
+                .margins
+                .iter()
+                .filter(|m| m.hi == data.s_pi[i])
+                .collect();
+            assert!(!mine.is_empty(), "margins of {i}");
+            for m in mine {
+                assert_eq!(x[m.lo][0], s[i]);
+                assert_ne!(x[m.lo][1], pi[i]);
+            }
+        }
+        assert_eq!(data.alt_off[2], data.alt_off[1]);
+        assert_eq!(
+            data.alt,
+            data.margins
+                .iter()
+                .filter(|m| m.hi == data.s_pi[0])
+                .map(|m| m.lo)
+                .collect::<Vec<_>>()
+        );
+        assert_eq!(x.len(), 6 + data.margins.len());
     }
 
     #[test]

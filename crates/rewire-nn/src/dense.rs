@@ -135,10 +135,9 @@ impl Mlp {
             let mut dx = with_f32(&dx, <[f32]>::to_vec)?;
             match self.activation() {
                 Activation::Relu => {
+                    // A select, not a conditional store: it vectorises and never mispredicts.
                     for (g, &z) in dx.iter_mut().zip(&trace.pre[i - 1]) {
-                        if z < 0.0 {
-                            *g = 0.0;
-                        }
+                        *g = if z < 0.0 { 0.0 } else { *g };
                     }
                 }
                 Activation::Tanh => with_f32(&trace.inputs[i], |y| {

@@ -126,6 +126,25 @@ impl Mlp {
         &self.layers
     }
 
+    /// A copy with its own storage (in no VarMap): a frozen target network for
+    /// [`Mlp::forward_detached`], which later updates of `self` leave alone.
+    pub fn frozen_copy(&self) -> candle_core::Result<Mlp> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                let bias = l.bias().map(Tensor::copy).transpose()?;
+                Ok(Linear::new(l.weight().copy()?, bias))
+            })
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Mlp {
+            layers,
+            activation: self.activation,
+            in_dim: self.in_dim,
+            out_dim: self.out_dim,
+        })
+    }
+
     /// Copies the current weights into a [`PlainMlp`] for fast small-batch inference.
     pub fn snapshot(&self) -> candle_core::Result<PlainMlp> {
         let mut layers = Vec::with_capacity(self.layers.len());
@@ -174,9 +193,43 @@ struct PlainLinear {
     out_dim: usize,
 }
 
-/// A frozen copy of an [`Mlp`] evaluated with plain loops over `Vec<f32>`: no tensor
-/// allocation, no dispatch. For batch sizes of one to a few dozen (acting in the environment,
-/// the proxy's per-transition π_n) this is several times faster than candle.
+impl PlainLinear {
+    /// `x·Wᵀ` of `batch` rows by candle's gemm (which picks its SIMD kernels at run time).
+    fn product(&self, x: &[f32], batch: usize) -> Vec<f32> {
+        let cpu = &candle_core::Device::Cpu;
+        let x = Tensor::from_slice(x, (batch, self.in_dim), cpu);
+        let w = Tensor::from_slice(&self.weight, (self.out_dim, self.in_dim), cpu);
+        x.and_then(|x| x.matmul(&w?.t()?)?.flatten_all()?.to_vec1())
+            .expect("shapes fit by construction")
+    }
+}
+
+/// From this many rows on, a [`PlainMlp`] layer is a matrix product: per row, gemm's AVX2
+/// kernels beat the dot-product loop, whose vector width is the build target's (SSE2).
+const GEMM_BATCH: usize = 8;
+
+/// Σ wᵢxᵢ over eight interleaved partial sums: a single running sum must be added in order,
+/// which keeps the compiler from vectorising it.
+fn dot(w: &[f32], x: &[f32]) -> f32 {
+    let (wc, xc) = (w.chunks_exact(8), x.chunks_exact(8));
+    let tail: f32 = wc
+        .remainder()
+        .iter()
+        .zip(xc.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    let mut lanes = [0.0f32; 8];
+    for (a, b) in wc.zip(xc) {
+        for k in 0..8 {
+            lanes[k] += a[k] * b[k];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// A frozen copy of an [`Mlp`] evaluated on `Vec<f32>`: for a few rows (acting in the
+/// environment, the proxy's per-transition π_n) plain loops, no tensor allocation and no
+/// dispatch; for batches, one gemm call per layer.
 #[derive(Debug, Clone)]
 pub struct PlainMlp {
     layers: Vec<PlainLinear>,
@@ -195,6 +248,7 @@ impl PlainMlp {
     }
 
     /// Forward pass of `batch = xs.len() / in_dim` rows; returns `batch × out_dim` values.
+    /// From [`GEMM_BATCH`] rows on, each layer is one matrix product (candle's gemm).
     pub fn forward(&self, xs: &[f32]) -> Vec<f32> {
         let in_dim = self.in_dim();
         assert_eq!(
@@ -206,21 +260,21 @@ impl PlainMlp {
         let mut h = xs.to_vec();
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
-            let mut next = vec![0.0f32; batch * layer.out_dim];
-            for b in 0..batch {
-                let x = &h[b * layer.in_dim..(b + 1) * layer.in_dim];
-                let y = &mut next[b * layer.out_dim..(b + 1) * layer.out_dim];
-                for (o, yo) in y.iter_mut().enumerate() {
-                    let w = &layer.weight[o * layer.in_dim..(o + 1) * layer.in_dim];
-                    let mut acc = layer.bias[o];
-                    for (wi, xi) in w.iter().zip(x) {
-                        acc += wi * xi;
+            let mut next = if batch >= GEMM_BATCH {
+                layer.product(&h, batch)
+            } else {
+                let mut next = Vec::with_capacity(batch * layer.out_dim);
+                for x in h.chunks_exact(layer.in_dim) {
+                    next.extend(layer.weight.chunks_exact(layer.in_dim).map(|w| dot(w, x)));
+                }
+                next
+            };
+            for row in next.chunks_exact_mut(layer.out_dim) {
+                for (y, b) in row.iter_mut().zip(&layer.bias) {
+                    *y += b;
+                    if l < last {
+                        *y = self.activation.apply_scalar(*y);
                     }
-                    *yo = if l < last {
-                        self.activation.apply_scalar(acc)
-                    } else {
-                        acc
-                    };
                 }
             }
             h = next;
@@ -310,5 +364,41 @@ mod tests {
         for (a, b) in want.iter().zip(&got) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
+    }
+
+    /// Both paths of the plain forward (dot products below `GEMM_BATCH` rows, gemm from it
+    /// on), with inputs wider than one 8-lane chunk and a remainder.
+    #[test]
+    fn plain_forward_agrees_with_candle_on_every_batch_size() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let mlp = Mlp::new(11, &[19, 5], 3, Activation::Relu, vb.pp("q")).unwrap();
+        let plain = mlp.snapshot().unwrap();
+        for batch in [1, GEMM_BATCH - 1, GEMM_BATCH, 3 * GEMM_BATCH + 1] {
+            let xs = Tensor::randn(0f32, 1.0, (batch, 11), &Device::Cpu).unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let want = flat(&mlp.forward(&xs).unwrap());
+            let got = plain.forward(&flat(&xs));
+            assert_eq!(got.len(), batch * 3);
+            for (a, b) in want.iter().zip(&got) {
+                assert!((a - b).abs() < 1e-5, "batch {batch}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_frozen_copy_keeps_its_weights_when_the_network_moves() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let mlp = Mlp::new(3, &[4], 2, Activation::Relu, vb.pp("q")).unwrap();
+        let xs = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let before = flat(mlp.forward(&xs).unwrap());
+        let frozen = mlp.frozen_copy().unwrap();
+        for var in varmap.all_vars() {
+            var.set(&(var.as_tensor() + 1.0).unwrap()).unwrap();
+        }
+        assert_ne!(flat(mlp.forward(&xs).unwrap()), before);
+        assert_eq!(flat(frozen.forward_detached(&xs).unwrap()), before);
     }
 }

@@ -1,4 +1,4 @@
-//! Adam with global gradient-norm clipping fused in, on plain `Vec<f32>` state.
+//! Adam (and plain SGD) with global gradient-norm clipping fused in, on plain `Vec<f32>` state.
 //!
 //! Numerically the same update as candle's `AdamW` with `weight_decay = 0` (and as
 //! `torch.optim.Adam`), preceded by `clip_grad_norm`; but where candle's optimiser runs about a
@@ -153,27 +153,13 @@ impl Adam {
     /// [`Adam::step`] with gradients computed by hand ([`Mlp::backward`](crate::Mlp::backward)),
     /// matched to the variables by tensor.
     pub fn step_params(&mut self, grads: &[ParamGrad]) -> candle_core::Result<f64> {
-        let flat = self
-            .slots
-            .iter()
-            .map(|slot| {
-                let id = slot.var.as_tensor().id();
-                grads
-                    .iter()
-                    .find(|g| g.param.id() == id)
-                    .map(|g| &g.grad[..])
-            })
-            .collect();
+        let flat = by_var(self.slots.iter().map(|s| &s.var), grads);
         self.apply(flat)
     }
 
     /// The clipped Adam update, with the flat gradient of each slot (`None`: no gradient).
     fn apply(&mut self, flat: Vec<Option<&[f32]>>) -> candle_core::Result<f64> {
-        let norm = flat.iter().flatten().map(|g| sum_sq(g)).sum::<f64>().sqrt();
-        let scale = match self.config.max_grad_norm {
-            Some(max) if norm > max => (max / (norm + 1e-6)) as f32,
-            _ => 1.0,
-        };
+        let (norm, scale) = clip_scale(&flat, self.config.max_grad_norm);
         self.step += 1;
         let c = self.config;
         let bc1 = 1.0 - c.beta1.powi(self.step);
@@ -204,6 +190,71 @@ impl Adam {
         }
         Ok(norm)
     }
+}
+
+/// Plain SGD, `θ ← θ − lr·g`, with the same fused global-norm clip as [`Adam`]: candle's `SGD`
+/// preceded by `clip_grad_norm`, on gradients computed by hand.
+pub struct Sgd {
+    vars: Vec<Var>,
+    lr: f64,
+    max_grad_norm: Option<f64>,
+}
+
+impl Sgd {
+    /// An optimiser of `vars` with step `lr`, clipping to `max_grad_norm` (None: no clipping).
+    pub fn new(vars: Vec<Var>, lr: f64, max_grad_norm: Option<f64>) -> Self {
+        Sgd {
+            vars,
+            lr,
+            max_grad_norm,
+        }
+    }
+
+    /// One step on gradients matched to the variables by tensor; variables without one are
+    /// left alone. Returns the gradient norm before clipping.
+    pub fn step_params(&mut self, grads: &[ParamGrad]) -> candle_core::Result<f64> {
+        let flat = by_var(self.vars.iter(), grads);
+        let (norm, scale) = clip_scale(&flat, self.max_grad_norm);
+        let step = self.lr as f32 * scale;
+        for (var, g) in self.vars.iter().zip(flat) {
+            let Some(g) = g else { continue };
+            let theta = with_f32(var.as_tensor(), |theta| {
+                theta
+                    .iter()
+                    .zip(g)
+                    .map(|(&t, &g)| t - step * g)
+                    .collect::<Vec<f32>>()
+            })?;
+            var.set(&Tensor::from_vec(theta, var.shape().clone(), var.device())?)?;
+        }
+        Ok(norm)
+    }
+}
+
+/// The flat gradient of each variable, in order, from hand-computed gradients.
+fn by_var<'a, 'g>(
+    vars: impl Iterator<Item = &'a Var>,
+    grads: &'g [ParamGrad],
+) -> Vec<Option<&'g [f32]>> {
+    vars.map(|var| {
+        let id = var.as_tensor().id();
+        grads
+            .iter()
+            .find(|g| g.param.id() == id)
+            .map(|g| &g.grad[..])
+    })
+    .collect()
+}
+
+/// The global L2 norm of the gradients and the factor that clips it to `max_norm` (PyTorch's
+/// `clip_grad_norm_`, with its 1e-6 so that a zero gradient stays finite).
+fn clip_scale(flat: &[Option<&[f32]>], max_norm: Option<f64>) -> (f64, f32) {
+    let norm = flat.iter().flatten().map(|g| sum_sq(g)).sum::<f64>().sqrt();
+    let scale = match max_norm {
+        Some(max) if norm > max => (max / (norm + 1e-6)) as f32,
+        _ => 1.0,
+    };
+    (norm, scale)
 }
 
 /// `x`, or 0 when it is subnormal. The moments of a parameter whose gradient stays 0 (a dead
@@ -287,6 +338,31 @@ mod tests {
             theirs.step(&g).unwrap();
         }
         assert_close(&a, &b, 1e-5);
+    }
+
+    #[test]
+    fn sgd_matches_candle_sgd_with_clipping() {
+        let init = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.1]], &Device::Cpu).unwrap();
+        let a = Var::from_tensor(&init).unwrap();
+        let b = Var::from_tensor(&init).unwrap();
+        let mut ours = Sgd::new(vec![a.clone()], 0.1, Some(0.5));
+        let mut theirs = candle_nn::SGD::new(vec![b.clone()], 0.1).unwrap();
+        let target = Tensor::new(&[[1.0f32, 1.0], [1.0, 1.0]], &Device::Cpu).unwrap();
+        let loss = |v: &Var| v.as_tensor().sub(&target).unwrap().sqr().unwrap().sum_all();
+        for _ in 0..5 {
+            // ∂/∂θ Σ (θ − 1)² = 2(θ − 1).
+            let grad = ((a.as_tensor() - &target).unwrap() * 2.0).unwrap();
+            let grads = [ParamGrad {
+                param: a.as_tensor().clone(),
+                grad: grad.flatten_all().unwrap().to_vec1().unwrap(),
+            }];
+            let norm = ours.step_params(&grads).unwrap();
+            let mut g = loss(&b).unwrap().backward().unwrap();
+            let reference = crate::grad::clip_grad_norm(&mut g, std::slice::from_ref(&b), 0.5);
+            assert!((norm - reference.unwrap()).abs() < 1e-5);
+            theirs.step(&g).unwrap();
+        }
+        assert_close(&a, &b, 1e-6);
     }
 
     fn flat(var: &Var) -> Vec<f32> {
