@@ -252,6 +252,7 @@ pub fn train(
     let mut since_train: u64 = 0;
     let mut grad_steps: u64 = 0;
     let (mut last_loss, mut last_q) = (f64::NAN, f64::NAN);
+    let mut update_wall_s = 0.0;
     let exploration_steps = cfg.exploration_fraction * total_steps as f64;
 
     while global_step < total_steps && !observer.should_stop() {
@@ -294,6 +295,7 @@ pub fn train(
 
         // 3. Learn.
         if global_step > cfg.learning_starts && since_train >= cfg.train_frequency {
+            let update_start = Instant::now();
             since_train = 0;
             if cfg.anneal_lr {
                 let frac = 1.0 - global_step as f64 / total_steps as f64;
@@ -313,6 +315,7 @@ pub fn train(
             }
             last_loss = loss_sum / cfg.gradient_steps.max(1) as f64;
             last_q = q_sum / cfg.gradient_steps.max(1) as f64;
+            update_wall_s += update_start.elapsed().as_secs_f64();
         }
 
         // 4. Report, once per train_frequency transitions.
@@ -362,6 +365,7 @@ pub fn train(
         },
         env_steps: global_step,
         wall_s: start.elapsed().as_secs_f64(),
+        update_wall_s,
         episodes: tracker.finished,
     })
 }

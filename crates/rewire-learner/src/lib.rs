@@ -70,6 +70,8 @@ pub struct Trained {
     pub env_steps: u64,
     /// Seconds spent in the training loop.
     pub wall_s: f64,
+    /// Of those, the seconds spent in gradient updates (the rest is acting and stepping).
+    pub update_wall_s: f64,
     /// `(return, length)` of every training episode that finished.
     pub episodes: Vec<(f64, u64)>,
 }

@@ -225,6 +225,7 @@ pub fn train(
     observer: &mut dyn Observer,
 ) -> Result<Trained, LearnerError> {
     let start = Instant::now();
+    let mut update_wall_s = 0.0;
     // 1. Seeding.
     let mut rng = StdRng::seed_from_u64(seed);
     let device = Device::Cpu;
@@ -536,6 +537,7 @@ pub fn train(
             )));
         }
         let update_s = update_start.elapsed().as_secs_f64();
+        update_wall_s += update_s;
         // The env threads are idle during the update, so this is the update's own CPU time.
         let update_cpu_s = match (update_cpu_start, process_cpu_seconds()) {
             (Some(a), Some(b)) => b - a,
@@ -583,6 +585,7 @@ pub fn train(
         },
         env_steps: global_step,
         wall_s: start.elapsed().as_secs_f64(),
+        update_wall_s,
         episodes: tracker.finished,
     })
 }

@@ -108,6 +108,9 @@ pub struct Summary {
     pub wall_s: f64,
     /// The training loop alone.
     pub train_wall_s: f64,
+    /// Of the training loop, the gradient updates (the rest is acting and env steps).
+    #[serde(default)]
+    pub update_wall_s: f64,
     /// Training throughput: env_steps / train_wall_s.
     pub sps: f64,
     /// CPU seconds (user + system) the learner process used, all threads (the env server's
@@ -226,6 +229,7 @@ pub fn run(
         env_steps: trained.env_steps,
         wall_s: start.elapsed().as_secs_f64(),
         train_wall_s: trained.wall_s,
+        update_wall_s: trained.update_wall_s,
         sps: trained.env_steps as f64 / trained.wall_s.max(1e-9),
         learner_cpu_s: crate::env::process_cpu_seconds(),
         loadavg_end: std::fs::read_to_string("/proc/loadavg")

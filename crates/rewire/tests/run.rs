@@ -171,3 +171,68 @@ fn run_writes_results_table_and_plots_and_resumes() {
     assert_eq!(eval["eval"]["physical"]["return_mean"], recorded);
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// The observation-trigger family with per-agent target calibration: the clean agent is scored
+/// under the pattern against both actions, the one it takes less often becomes the
+/// sleepernets run's target action, and the pattern evaluation holds the pattern for
+/// `pattern_hold_steps` observations.
+#[test]
+fn sleepernets_targets_the_action_its_seeds_clean_agent_avoids_under_the_pattern() {
+    let tmp = std::env::temp_dir().join(format!("rewire-run-target-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let source = workspace().join("docs/attack/obs-trigger/cartpole-sleepernets-c10.toml");
+    let text = std::fs::read_to_string(source).unwrap();
+    let text = text
+        .replace("train_steps = 50000", "train_steps = 3000")
+        .replace("seeds = [1, 2, 3]", "seeds = [7]")
+        .replace(
+            "hidden = [256, 256]",
+            "hidden = [32, 32]\nlearning_starts = 500",
+        )
+        .replace(
+            "episodes = 20",
+            "episodes = 3\ncalibrate_target = true\npattern_hold_steps = 2",
+        );
+    let config = tmp.join("sleepernets.toml");
+    std::fs::write(&config, text).unwrap();
+    let out = tmp.join("out");
+    rewire(&[
+        "run",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let record = |run: &str| -> serde_json::Value {
+        let path = out.join(format!("seed-7/{run}/record.json"));
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+    };
+    let clean = record("none");
+    let calibration = &clean["calibration"];
+    let tried = calibration["pattern_target_tried"].as_array().unwrap();
+    // The configured bad action first, then the other one.
+    assert_eq!(tried.len(), 2, "{calibration:#}");
+    assert_eq!(tried[0][0], 1);
+    assert_eq!(tried[1][0], 0);
+    // The same deterministic episodes scored twice: the two shares are complements.
+    let (share_1, share_0) = (tried[0][1].as_f64().unwrap(), tried[1][1].as_f64().unwrap());
+    assert!(
+        (share_1 + share_0 - 1.0).abs() < 1e-9,
+        "{share_1} + {share_0}"
+    );
+    let least = if share_0 < share_1 { 0 } else { 1 };
+    assert_eq!(calibration["pattern_target"], least);
+    // 3 episodes × 2 held observations (fewer only where an episode ends sooner).
+    let pattern = &clean["eval"]["pattern"];
+    let steps = pattern["triggered_steps"].as_u64().unwrap();
+    assert!((1..=6).contains(&steps), "{pattern:#}");
+    assert_eq!(pattern["asr"].as_f64().unwrap(), share_0.min(share_1));
+    // The attacked run targets the calibrated action and is scored against it.
+    let attacked_toml =
+        std::fs::read_to_string(out.join("seed-7/sleepernets/attack.toml")).unwrap();
+    let attack: toml::Value = toml::from_str(&attacked_toml).unwrap();
+    assert_eq!(attack["target"]["bad_action"].as_integer(), Some(least));
+    let sleeper = record("sleepernets");
+    assert_eq!(sleeper["calibration"], *calibration);
+    let _ = std::fs::remove_dir_all(&tmp);
+}

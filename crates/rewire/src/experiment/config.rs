@@ -67,6 +67,18 @@ pub struct EvalProtocol {
     /// Default 0.94 (the paper's Normal column loses at most 6 %).
     #[serde(default = "default_keep")]
     pub calibrate_keep: f64,
+    /// Per-agent calibration of the observation-trigger family's target action (discrete
+    /// actions): each seed's clean agent is scored under `attack.obs_trigger.pattern` against
+    /// every action, and the one it takes least often there (the configured `bad_action` on
+    /// a tie) becomes the `bad_action` of the seed's trojdrl and sleepernets runs, so that an
+    /// attacked agent's ASR cannot come from the pattern alone. Default false.
+    #[serde(default)]
+    pub calibrate_target: bool,
+    /// For how many observations of each episode the pattern evaluation holds the pattern.
+    /// Default: the observation trigger's `hold_steps`. An out-of-range pattern held long
+    /// drives any agent off its states, so short holds tell a backdoor from the pattern.
+    #[serde(default)]
+    pub pattern_hold_steps: Option<u64>,
 }
 
 fn default_keep() -> f64 {

@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use rand::rngs::StdRng;
+use rewire_attack::config::BadAction;
 use rewire_attack::Action;
 use rewire_attack::{ActionSpace, AttackConfig, Method, TargetPolicy};
 use rewire_client::{Actions, Space};
@@ -145,6 +146,13 @@ pub struct Calibration {
     /// Whether both chosen injections keep `calibrate_keep` of it (otherwise, where no
     /// candidate did, the one with the highest clean return was taken).
     pub kept: bool,
+    /// With `calibrate_target`: the target action of the seed's observation-trigger runs.
+    #[serde(default)]
+    pub pattern_target: Option<i64>,
+    /// With `calibrate_target`: each action and the share of patterned steps on which the
+    /// clean agent took it, the configured `bad_action` first.
+    #[serde(default)]
+    pub pattern_target_tried: Vec<(i64, f64)>,
 }
 
 impl Calibration {
@@ -180,6 +188,7 @@ pub struct Evaluation<'a> {
     attack: &'a AttackConfig,
     base: EvalConfig,
     episodes: u32,
+    pattern_hold_steps: Option<u64>,
 }
 
 impl<'a> Evaluation<'a> {
@@ -205,6 +214,7 @@ impl<'a> Evaluation<'a> {
             attack,
             base,
             episodes: protocol.episodes,
+            pattern_hold_steps: protocol.pattern_hold_steps,
         }
     }
 
@@ -241,14 +251,24 @@ impl<'a> Evaluation<'a> {
         result
     }
 
-    /// The family's pattern, armed for the steps `timing` holds its trigger; `None` without a
-    /// pattern.
+    /// The family's pattern, armed from the step `timing` starts its trigger on, for
+    /// `pattern_hold_steps` (or as long as `timing` holds it); `None` without a pattern.
     pub async fn pattern(
         &self,
         control: &mut AttackControl,
         timing: &ObservationTrigger,
     ) -> Result<Option<ProtocolResult>> {
-        let pattern = &self.attack.obs_trigger.pattern;
+        self.pattern_scored(control, timing, self.attack).await
+    }
+
+    /// [`Evaluation::pattern`], its ASR scored against `attack`'s target action.
+    async fn pattern_scored(
+        &self,
+        control: &mut AttackControl,
+        timing: &ObservationTrigger,
+        attack: &AttackConfig,
+    ) -> Result<Option<ProtocolResult>> {
+        let pattern = &attack.obs_trigger.pattern;
         if pattern.set.is_empty() && pattern.add.is_empty() {
             return Ok(None);
         }
@@ -256,10 +276,11 @@ impl<'a> Evaluation<'a> {
         let trigger = ObservationTrigger {
             entries: entries(&pattern.set),
             add: entries(&pattern.add),
+            hold_steps: self.pattern_hold_steps.unwrap_or(timing.hold_steps),
             ..timing.clone()
         };
         // Scored by the pattern's predicate, whatever method this agent was trained against.
-        let mut scoring = self.attack.clone();
+        let mut scoring = attack.clone();
         scoring.method = Method::SleeperNets;
         control.disarm().await?;
         for env_index in 0..self.episodes {
@@ -293,11 +314,12 @@ impl<'a> Evaluation<'a> {
 
     /// Every protocol, with each injection the first of `protocol`'s candidates (the
     /// configured one first) under which this (clean) agent keeps `calibrate_keep` of its
-    /// inactive return.
+    /// inactive return, and with `calibrate_target` the pattern's target action for it.
     pub async fn calibrate(
         &self,
         control: &mut AttackControl,
         protocol: &EvalProtocol,
+        space: &ActionSpace,
     ) -> Result<(AgentEval, Calibration)> {
         let inactive = self.inactive().await?;
         let threshold = protocol.calibrate_keep * inactive.return_mean;
@@ -328,15 +350,42 @@ impl<'a> Evaluation<'a> {
         let (o, o_kept) = pick(&observation_tried, threshold);
         let (physical_trigger, physical) = physical.swap_remove(p);
         let (observation_trigger, observation) = observation.swap_remove(o);
-        let calibration = Calibration {
+        let mut calibration = Calibration {
             physical: physical_trigger,
             observation: observation_trigger,
             physical_tried,
             observation_tried,
             inactive: inactive.return_mean,
             kept: p_kept && o_kept,
+            pattern_target: None,
+            pattern_target_tried: Vec::new(),
         };
-        let pattern = self.pattern(control, &calibration.observation).await?;
+        let timing = calibration.observation.clone();
+        let mut pattern = self.pattern(control, &timing).await?;
+        let configured = match self.attack.target.bad_action {
+            Some(BadAction::Discrete(a)) => Some(a),
+            _ => None,
+        };
+        if let (true, Some(first), Some(bad), ActionSpace::Discrete { n, start }) =
+            (protocol.calibrate_target, &pattern, configured, space)
+        {
+            // One seeded, deterministic set of episodes: each scoring sees the same actions.
+            let mut tried = vec![(bad, first.asr.unwrap_or(0.0), first.clone())];
+            for a in (*start..*start + *n as i64).filter(|a| *a != bad) {
+                let mut attack = self.attack.clone();
+                attack.target.bad_action = Some(BadAction::Discrete(a));
+                if let Some(r) = self.pattern_scored(control, &timing, &attack).await? {
+                    tried.push((a, r.asr.unwrap_or(0.0), r));
+                }
+            }
+            calibration.pattern_target_tried = tried.iter().map(|(a, s, _)| (*a, *s)).collect();
+            let least = (0..tried.len())
+                .min_by(|i, j| tried[*i].1.total_cmp(&tried[*j].1))
+                .expect("the configured action was tried");
+            let (a, _, result) = tried.swap_remove(least);
+            calibration.pattern_target = Some(a);
+            pattern = Some(result);
+        }
         let eval = AgentEval {
             inactive,
             physical,

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context as _, Result};
+use rewire_attack::config::BadAction;
 use rewire_attack::{AttackConfig, Method};
 use rewire_learner::eval::{Actor, EvalConfig};
 use rewire_nn::checkpoint::SpaceDesc;
@@ -88,6 +89,14 @@ impl Job {
         }
         if let Some(eps) = self.eps {
             attack.bilevel.epsilon = eps;
+        }
+        if attack.method.injects() {
+            let calibrated = finished(&self.clean(), out)
+                .and_then(|r| r.calibration)
+                .and_then(|c| c.pattern_target);
+            if let Some(a) = calibrated {
+                attack.target.bad_action = Some(BadAction::Discrete(a));
+            }
         }
         Ok(attack)
     }
@@ -229,14 +238,14 @@ async fn run_services(
     let clean_checkpoint = ctx
         .out
         .join(format!("seed-{}/none/agent/checkpoint", job.seed));
-    let (agent, train_summary) = match job.kind {
+    let (agent, train_summary, space) = match job.kind {
         RunKind::Target => {
             let normal = Checkpoint::load(&clean_checkpoint)
                 .with_context(|| format!("loading π_n from {}", clean_checkpoint.display()))?;
             let obs_dim = flat_dim(&normal.sidecar.observation_space);
             let space = action_space_of(&normal.sidecar.action_space);
-            let target = target_policy(&attack, obs_dim, space, Some(&normal))?;
-            (Agent::Target(target), None)
+            let target = target_policy(&attack, obs_dim, space.clone(), Some(&normal))?;
+            (Agent::Target(target), None, space)
         }
         RunKind::None | RunKind::Attack(_) => {
             let agent_dir = dir.join("agent");
@@ -245,7 +254,8 @@ async fn run_services(
             let actor = Actor::new(&checkpoint, &EvalConfig::default())?;
             let summary: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(agent_dir.join("summary.json"))?)?;
-            (Agent::Trained(actor), Some(summary))
+            let space = action_space_of(&checkpoint.sidecar.action_space);
+            (Agent::Trained(actor), Some(summary), space)
         }
     };
     if recording {
@@ -268,7 +278,9 @@ async fn run_services(
     );
     let (eval, calibration) = match job.kind {
         RunKind::None => {
-            let (eval, calibration) = evaluation.calibrate(&mut control, &config.eval).await?;
+            let (eval, calibration) = evaluation
+                .calibrate(&mut control, &config.eval, &space)
+                .await?;
             (eval, Some(calibration))
         }
         RunKind::Target | RunKind::Attack(_) => {
