@@ -2239,7 +2239,14 @@ mod tests {
         assert_q(&b, [[1.68, 1.3], [1.39, 1.6]]);
         let mut continuous = BilevelConfig::default();
         edit(&mut continuous);
-        let target = TargetPolicy::new(
+        let target = box_target();
+        let err = Bilevel::new(&continuous, 0.9, 16, 0, target).unwrap_err();
+        assert!(err.to_string().contains("discrete"), "{err}");
+    }
+
+    /// One-dimensional states and actions in [−1, 1]: T is s > 0.5, a_bad = 1, π_n ≡ 0.
+    fn box_target() -> TargetPolicy {
+        TargetPolicy::new(
             1,
             ActionSpace::Box {
                 low: vec![-1.0],
@@ -2259,35 +2266,13 @@ mod tests {
                 Action::Continuous(vec![0.0])
             }))),
         )
-        .unwrap();
-        let err = Bilevel::new(&continuous, 0.9, 16, 0, target).unwrap_err();
-        assert!(err.to_string().contains("discrete"), "{err}");
+        .unwrap()
     }
 
     /// Continuous actions: Q̄'s stacked inputs sit where the step's indices say.
     #[test]
     fn continuous_round_data_stacks_every_input_at_its_index() {
-        let target = TargetPolicy::new(
-            1,
-            ActionSpace::Box {
-                low: vec![-1.0],
-                high: vec![1.0],
-            },
-            Trigger::new(
-                vec![Clause {
-                    index: 0,
-                    gt: Some(0.5),
-                    ..Clause::default()
-                }],
-                1,
-            )
-            .unwrap(),
-            Action::Continuous(vec![1.0]),
-            Some(Arc::new(FnPolicy(|_: &[f32]| {
-                Action::Continuous(vec![0.0])
-            }))),
-        )
-        .unwrap();
+        let target = box_target();
         let cfg = BilevelConfig {
             q_update: QUpdate::Td,
             ..BilevelConfig::default()
