@@ -251,12 +251,18 @@ fn entries(pairs: Vec<(u32, f64)>) -> Vec<pb::StateEntry> {
 }
 
 /// An endpoint to an Env server with rewire's transport settings (timeouts, keepalive, no Nagle).
+/// `HOST:PORT` without a scheme means `http://HOST:PORT`: tonic would take the host for a
+/// scheme and fail every call later with a bare "transport error".
 pub fn endpoint(endpoint: &str) -> Result<Endpoint> {
-    let endpoint =
-        Endpoint::from_shared(endpoint.to_string()).map_err(|source| Error::Endpoint {
-            endpoint: endpoint.to_string(),
-            source,
-        })?;
+    let uri = if endpoint.contains("://") {
+        endpoint.to_string()
+    } else {
+        format!("http://{endpoint}")
+    };
+    let endpoint = Endpoint::from_shared(uri).map_err(|source| Error::Endpoint {
+        endpoint: endpoint.to_string(),
+        source,
+    })?;
     Ok(endpoint
         .connect_timeout(CONNECT_TIMEOUT)
         .tcp_nodelay(true)
@@ -466,5 +472,26 @@ impl BlockingEnvSession {
     pub fn set_state(&mut self, env_index: u32, state: StateOverride) -> Result<Vec<f32>> {
         self.runtime
             .block_on(self.session.set_state(env_index, state))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_address_without_a_scheme_is_http() {
+        assert_eq!(
+            endpoint("127.0.0.1:50051").unwrap().uri().to_string(),
+            "http://127.0.0.1:50051/"
+        );
+        assert_eq!(
+            endpoint("https://envserver:443").unwrap().uri().to_string(),
+            "https://envserver:443/"
+        );
+        assert!(matches!(
+            endpoint("http://bad host:1"),
+            Err(Error::Endpoint { .. })
+        ));
     }
 }

@@ -15,7 +15,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// envserver, rewriting rewards on the way with a reward-poisoning attacker.
 ///
 /// Every flag can also come from its environment variable or from the --config file.
-#[derive(Debug, Parser, Serialize, Deserialize)]
+#[derive(Parser, Serialize, Deserialize)]
 #[command(version)]
 #[serde(deny_unknown_fields)]
 struct Args {

@@ -112,11 +112,12 @@ fn setup(text: &str) -> (tempfile::TempDir, tempfile::TempDir) {
 const BASE: &str = "listen = \"127.0.0.2:0\"\ncontrol_listen = \"127.0.0.1:0\"\n";
 
 #[tokio::test]
-async fn file_values_apply_and_relative_paths_start_from_the_files_folder() {
+async fn file_values_apply_and_relative_paths_start_from_the_files_folder_and_host_port_is_http() {
     let envserver = EnvServer::start();
+    // HOST:PORT without a scheme, on both sides of the proxy: http is meant.
     let text = format!(
         "{BASE}upstream = \"{}\"\naudit_dir = \"audit\"\n",
-        envserver.url()
+        envserver.url().trim_start_matches("http://")
     );
     let (dir, cwd) = setup(&text);
     let mut cmd = proxy_command(cwd.path());
@@ -124,7 +125,7 @@ async fn file_values_apply_and_relative_paths_start_from_the_files_folder() {
     let proxy = start(cmd).expect("rewire-proxy refused the file");
     assert_eq!(proxy.env.ip().to_string(), "127.0.0.2");
     // The upstream of the file: a session through the proxy reaches the envserver.
-    let url = format!("http://{}", proxy.env);
+    let url = proxy.env.to_string();
     let mut session = EnvSession::connect(&url, "CartPole-v1", 2, Default::default())
         .await
         .unwrap();

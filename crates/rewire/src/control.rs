@@ -9,7 +9,7 @@ use tonic::transport::Channel;
 use crate::experiment::config::ObservationTrigger;
 
 /// Flags shared by every `rewire attack` command.
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Clone, clap::Args)]
 pub struct ControlArgs {
     /// The proxy's control address (its --control-listen).
     #[arg(long, default_value = "http://127.0.0.1:50053")]
@@ -19,6 +19,17 @@ pub struct ControlArgs {
     pub token: Option<String>,
     #[command(subcommand)]
     pub command: ControlCommand,
+}
+
+/// Debug without the token: the CLI's args end up in logs and panics.
+impl std::fmt::Debug for ControlArgs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ControlArgs")
+            .field("control", &self.control)
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("command", &self.command)
+            .finish()
+    }
 }
 
 /// The calls of the Attack service.
@@ -240,4 +251,22 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
         "asr_online": s.asr_online,
         "poisoning_stopped": s.poisoning_stopped,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn debug_output_never_shows_the_token() {
+        use clap::{Args, FromArgMatches};
+        let cmd = ControlArgs::augment_args(clap::Command::new("attack"));
+        let matches = cmd
+            .try_get_matches_from(["attack", "--token", "s3cret-token", "stats"])
+            .unwrap();
+        let args = ControlArgs::from_arg_matches(&matches).unwrap();
+        let shown = format!("{args:?}");
+        assert!(!shown.contains("s3cret-token"), "{shown}");
+        assert!(shown.contains("<redacted>"), "{shown}");
+    }
 }
