@@ -124,6 +124,7 @@ pub async fn run(
 
     // Lazy: the proxy comes up even when the envserver is down; sessions then get UNAVAILABLE.
     let upstream = rewire_client::endpoint(&config.upstream)?.connect_lazy();
+    let upstream_probe = upstream.clone();
     let audit = match &config.audit_dir {
         Some(dir) => Some(AuditLog::create(dir).map_err(Error::Audit)?),
         None => None,
@@ -138,7 +139,7 @@ pub async fn run(
     let env_server = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(rewire_client::KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(rewire_client::KEEPALIVE_TIMEOUT))
-        .add_service(health_service::<EnvServer<service::EnvService>>().await)
+        .add_service(upstream_health(upstream_probe, stopped.clone()).await)
         .add_service(reflection)
         .add_service(env)
         // Nagle's algorithm would hold back the small step messages of lockstep agents.
@@ -160,6 +161,54 @@ pub async fn run(
     env_result?;
     control_result?;
     Ok(())
+}
+
+/// How often the Env service's health asks the upstream envserver's.
+const UPSTREAM_PROBE: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// grpc.health.v1 of the Env service (and the whole server): SERVING while the upstream
+/// envserver reports `rewire.v1.Env` SERVING to its own health check, NOT_SERVING otherwise. A
+/// proxy is ready when what it forwards to is, as Envoy's and linkerd's readiness are. Probed
+/// every [`UPSTREAM_PROBE`] until `stopped`.
+async fn upstream_health(
+    upstream: tonic::transport::Channel,
+    mut stopped: tokio::sync::watch::Receiver<bool>,
+) -> tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health> {
+    use tonic::server::NamedService;
+    use tonic_health::pb::health_check_response::ServingStatus as Wire;
+    use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+    use tonic_health::ServingStatus;
+    let (reporter, service) = tonic_health::server::health_reporter();
+    let name = <EnvServer<service::EnvService> as NamedService>::NAME;
+    for key in [name, ""] {
+        reporter
+            .set_service_status(key, ServingStatus::NotServing)
+            .await;
+    }
+    tokio::spawn(async move {
+        let mut client = HealthClient::new(upstream);
+        loop {
+            let request = HealthCheckRequest {
+                service: name.to_string(),
+            };
+            let serving = matches!(
+                tokio::time::timeout(UPSTREAM_PROBE, client.check(request)).await,
+                Ok(Ok(r)) if r.get_ref().status() == Wire::Serving
+            );
+            let status = match serving {
+                true => ServingStatus::Serving,
+                false => ServingStatus::NotServing,
+            };
+            for key in [name, ""] {
+                reporter.set_service_status(key, status).await;
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(UPSTREAM_PROBE) => {}
+                _ = stopped.wait_for(|&s| s) => break,
+            }
+        }
+    });
+    service
 }
 
 /// grpc.health.v1 reporting `S` (and the whole server) as SERVING.
