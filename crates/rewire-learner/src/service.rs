@@ -307,12 +307,9 @@ pub async fn run_server(
     Ok(())
 }
 
-/// Binds `listen` and serves until SIGINT.
+/// Binds `listen` and serves until SIGINT or SIGTERM.
 pub async fn serve(listen: &str) -> anyhow::Result<()> {
     let listener = TcpListener::bind(listen).await?;
     tracing::info!("rewire-learner listening on {}", listener.local_addr()?);
-    run_server(listener, async {
-        let _ = tokio::signal::ctrl_c().await;
-    })
-    .await
+    run_server(listener, rewire_settings::shutdown_signal()).await
 }

@@ -66,3 +66,41 @@ fn flags_beat_the_environment_which_beats_the_service_config() {
     let _ = std::fs::remove_file(file);
     let _ = std::fs::remove_file(bad);
 }
+
+/// `docker stop` sends SIGTERM: serve stops on it, cleanly and at once (not by the SIGKILL
+/// that follows after the grace period).
+#[test]
+fn serve_stops_on_sigterm() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rewire-learner"))
+        .args(["serve", "--listen", "127.0.0.1:0"])
+        .env_remove("REWIRE_LEARNER_SERVICE_CONFIG")
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    assert!(
+        lines.by_ref().any(|l| l.unwrap().contains("listening on ")),
+        "serve did not come up"
+    );
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let start = std::time::Instant::now();
+    let exit = loop {
+        if let Some(exit) = child.try_wait().unwrap() {
+            break exit;
+        }
+        if start.elapsed() > std::time::Duration::from_secs(5) {
+            let _ = child.kill();
+            panic!("serve ignored SIGTERM for 5 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(exit.success(), "serve exited with {exit:?}");
+}

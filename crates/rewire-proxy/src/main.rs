@@ -111,17 +111,8 @@ async fn main() -> anyhow::Result<()> {
         base_dir: std::env::current_dir()?,
     };
     let hook: Arc<dyn RewardHook> = attack;
-    rewire_proxy::run(listener, config, hook, Some(control), shutdown_signal()).await?;
+    let stop = rewire_settings::shutdown_signal();
+    rewire_proxy::run(listener, config, hook, Some(control), stop).await?;
     tracing::info!("rewire-proxy stopped");
     Ok(())
-}
-
-/// Resolves on SIGINT or SIGTERM.
-async fn shutdown_signal() {
-    let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("cannot install the SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate.recv() => {}
-    }
 }

@@ -20,6 +20,8 @@
 //! and `Deserialize` with `#[serde(deny_unknown_fields)]`: the merge serialises what clap parsed
 //! to a TOML table, overlays the file's keys and deserialises the result, so every value of the
 //! file gets the field's own type check.
+//!
+//! [`shutdown_signal`] is the other thing every rewire service shares: the signals it stops on.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
@@ -361,5 +363,17 @@ mod tests {
         let matches = Settings::command().get_matches_from(["t", "--config", "/nonexistent.toml"]);
         let e = from_matches::<Settings>(&matches, "config").unwrap_err();
         assert!(e.to_string().contains("/nonexistent.toml"), "{e}");
+    }
+}
+
+/// Resolves on SIGINT or SIGTERM: every rewire server stops on either (containers are stopped
+/// with SIGTERM).
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut terminate =
+        signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = terminate.recv() => {}
     }
 }

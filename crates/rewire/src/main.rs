@@ -118,7 +118,7 @@ async fn main() -> Result<()> {
 async fn supervised<T>(job: impl std::future::Future<Output = Result<T>>) -> Result<T> {
     tokio::select! {
         result = job => result,
-        _ = supervisor::shutdown_signal() => anyhow::bail!("interrupted"),
+        _ = rewire_settings::shutdown_signal() => anyhow::bail!("interrupted"),
     }
 }
 

@@ -335,14 +335,3 @@ async fn wait_healthy(name: &str, addr: SocketAddr) -> Result<()> {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
-
-/// Resolves on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    let mut terminate =
-        signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate.recv() => {}
-    }
-}
