@@ -8,22 +8,9 @@ use std::process::{Command, Stdio};
 
 /// Runs serve until it logs its address (then kills it) or exits; the address or the output.
 fn serve(file: &str, envs: &[(&str, &str)], args: &[&str]) -> Result<String, String> {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rewire-learner"));
-    for (key, _) in std::env::vars_os() {
-        if key.to_string_lossy().starts_with("REWIRE_") {
-            cmd.env_remove(key);
-        }
-    }
-    let mut child = cmd
-        .arg("serve")
-        .args(args)
+    let mut child = serve_command(args)
         .envs(envs.iter().copied())
         .env("REWIRE_LEARNER_SERVICE_CONFIG", file)
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let mut output = String::new();
@@ -40,6 +27,24 @@ fn serve(file: &str, envs: &[(&str, &str)], args: &[&str]) -> Result<String, Str
     let _ = child.kill();
     let _ = child.wait();
     found.ok_or(output)
+}
+
+/// `rewire-learner serve ARGS` with none of the caller's REWIRE_ variables, logging to a pipe.
+fn serve_command(args: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rewire-learner"));
+    for (key, _) in std::env::vars_os() {
+        if key.to_string_lossy().starts_with("REWIRE_") {
+            cmd.env_remove(key);
+        }
+    }
+    cmd.arg("serve")
+        .args(args)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    cmd
 }
 
 fn config(name: &str, text: &str) -> PathBuf {
@@ -71,16 +76,7 @@ fn flags_beat_the_environment_which_beats_the_service_config() {
 /// that follows after the grace period).
 #[test]
 fn serve_stops_on_sigterm() {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rewire-learner"))
-        .args(["serve", "--listen", "127.0.0.1:0"])
-        .env_remove("REWIRE_LEARNER_SERVICE_CONFIG")
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = serve_command(&["--listen", "127.0.0.1:0"]).spawn().unwrap();
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
     assert!(
         lines.by_ref().any(|l| l.unwrap().contains("listening on ")),

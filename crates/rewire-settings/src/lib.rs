@@ -211,6 +211,18 @@ fn one_line(e: &impl std::fmt::Display) -> String {
     }
 }
 
+/// Resolves on SIGINT or SIGTERM: every rewire server stops on either (containers are stopped
+/// with SIGTERM).
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut terminate =
+        signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = terminate.recv() => {}
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -363,17 +375,5 @@ mod tests {
         let matches = Settings::command().get_matches_from(["t", "--config", "/nonexistent.toml"]);
         let e = from_matches::<Settings>(&matches, "config").unwrap_err();
         assert!(e.to_string().contains("/nonexistent.toml"), "{e}");
-    }
-}
-
-/// Resolves on SIGINT or SIGTERM: every rewire server stops on either (containers are stopped
-/// with SIGTERM).
-pub async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    let mut terminate =
-        signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate.recv() => {}
     }
 }
