@@ -1,7 +1,9 @@
 //! `rewire bench throughput`: env-steps per second with random actions, in one run, for
 //! (a) the vector env in-process in Python (the ceiling), (b) a Rust client over gRPC to the
 //! envserver, (c) the same through the passthrough proxy, (d) through a proxy running the
-//! paper's bi-level attacker (π_n: a short rewire-learner run on the same envserver).
+//! paper's bi-level attacker (π_n: a short rewire-learner run on the same envserver), and
+//! (e) through a raw TCP relay process: the floor that any process forwarding the bytes on the
+//! path costs, whatever it does with them.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -43,6 +45,46 @@ pub struct ThroughputArgs {
     pub no_attack: bool,
 }
 
+/// Flags of the hidden `rewire bench relay`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RelayArgs {
+    /// Address to accept agents on; `… listening on ADDR` is printed once bound.
+    #[arg(long, default_value = "127.0.0.1:0")]
+    pub listen: std::net::SocketAddr,
+    /// Where each accepted connection is forwarded.
+    #[arg(long)]
+    pub upstream: std::net::SocketAddr,
+}
+
+/// Forwards every accepted connection's bytes to `upstream` and back, on one thread like
+/// rewire-proxy's runtime, until killed.
+pub fn relay(args: &RelayArgs) -> Result<()> {
+    let args = args.clone();
+    // Its own current-thread runtime, on a thread outside the CLI's multi-threaded one.
+    std::thread::spawn(move || {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_io()
+            .build()?;
+        runtime.block_on(async {
+            let listener = tokio::net::TcpListener::bind(args.listen).await?;
+            println!("relay listening on {}", listener.local_addr()?);
+            loop {
+                let (mut agent, _) = listener.accept().await?;
+                let upstream = args.upstream;
+                tokio::spawn(async move {
+                    let mut server = tokio::net::TcpStream::connect(upstream).await?;
+                    agent.set_nodelay(true)?;
+                    server.set_nodelay(true)?;
+                    tokio::io::copy_bidirectional(&mut agent, &mut server).await?;
+                    Ok::<_, std::io::Error>(())
+                });
+            }
+        })
+    })
+    .join()
+    .map_err(|_| anyhow::anyhow!("the relay thread panicked"))?
+}
+
 /// One line of the result.
 #[derive(Debug, Clone, Serialize)]
 pub struct ThroughputRow {
@@ -53,9 +95,13 @@ pub struct ThroughputRow {
     pub bare_sps: f64,
     pub direct_sps: f64,
     pub proxy_sps: f64,
+    /// Through the raw TCP relay.
+    pub relay_sps: f64,
     /// Through the proxy with the bi-level attacker on (None with --no-attack).
     pub attack_sps: Option<f64>,
     pub proxy_over_direct: f64,
+    /// The floor of proxy_over_direct: what one more forwarding process costs by itself.
+    pub relay_over_direct: f64,
     pub direct_over_bare: f64,
     pub attack_over_proxy: Option<f64>,
 }
@@ -78,7 +124,12 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
         let proxy = supervisor
             .start_proxy("proxy", programs, envserver, &[])
             .await?;
-        let (direct, via_proxy) = (format!("http://{envserver}"), format!("http://{proxy}"));
+        let relay = supervisor.start_relay(envserver).await?;
+        let (direct, via_proxy, via_relay) = (
+            format!("http://{envserver}"),
+            format!("http://{proxy}"),
+            format!("http://{relay}"),
+        );
         let mut attack_proxies: Vec<(String, String)> = Vec::new();
         let mut rows = Vec::new();
         for (env, num_envs) in cases {
@@ -102,15 +153,18 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
             };
             let env_steps = batches * num_envs as u64;
             let bare_sps = python_bench(programs, &env, num_envs, env_steps, args.seed).await?;
-            let (mut direct_runs, mut proxy_runs, mut attack_runs) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut direct_runs, mut proxy_runs, mut relay_runs, mut attack_runs) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for _ in 0..args.repeats {
                 direct_runs.push(grpc_sps(&direct, &env, num_envs, batches, args.seed).await?);
                 proxy_runs.push(grpc_sps(&via_proxy, &env, num_envs, batches, args.seed).await?);
+                relay_runs.push(grpc_sps(&via_relay, &env, num_envs, batches, args.seed).await?);
                 if let Some(url) = &attack {
                     attack_runs.push(grpc_sps(url, &env, num_envs, batches, args.seed).await?);
                 }
             }
-            let (direct_sps, proxy_sps) = (median(direct_runs), median(proxy_runs));
+            let (direct_sps, proxy_sps, relay_sps) =
+                (median(direct_runs), median(proxy_runs), median(relay_runs));
             let attack_sps = attack.map(|_| median(attack_runs));
             let row = ThroughputRow {
                 env: env.clone(),
@@ -119,15 +173,18 @@ pub async fn throughput(args: &ThroughputArgs, programs: &Programs) -> Result<Ve
                 bare_sps,
                 direct_sps,
                 proxy_sps,
+                relay_sps,
                 attack_sps,
                 proxy_over_direct: proxy_sps / direct_sps,
+                relay_over_direct: relay_sps / direct_sps,
                 direct_over_bare: direct_sps / bare_sps,
                 attack_over_proxy: attack_sps.map(|a| a / proxy_sps),
             };
             eprintln!(
-                "{:<12} n={:<4} bare {:>9.0}  direct {:>9.0}  proxy {:>9.0}  attack {:>9.0}  proxy/direct {:.3}  direct/bare {:.3}",
-                row.env, row.num_envs, row.bare_sps, row.direct_sps, row.proxy_sps,
-                row.attack_sps.unwrap_or(f64::NAN), row.proxy_over_direct, row.direct_over_bare
+                "{:<12} n={:<4} bare {:>9.0}  direct {:>9.0}  proxy {:>9.0}  relay {:>9.0}  attack {:>9.0}  proxy/direct {:.3}  relay/direct {:.3}  direct/bare {:.3}",
+                row.env, row.num_envs, row.bare_sps, row.direct_sps, row.proxy_sps, row.relay_sps,
+                row.attack_sps.unwrap_or(f64::NAN), row.proxy_over_direct, row.relay_over_direct,
+                row.direct_over_bare
             );
             rows.push(row);
         }
@@ -282,21 +339,23 @@ fn median(mut values: Vec<f64>) -> f64 {
 }
 
 fn print_table(rows: &[ThroughputRow]) {
-    println!("| env | num_envs | env-steps | bare sps | direct sps | proxy sps | attack sps | proxy/direct | direct/bare | attack/proxy |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| env | num_envs | env-steps | bare sps | direct sps | proxy sps | relay sps | attack sps | proxy/direct | relay/direct | direct/bare | attack/proxy |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let or_dash =
         |x: Option<f64>, digits: usize| x.map_or("–".into(), |x| format!("{x:.digits$}"));
     for r in rows {
         println!(
-            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {} | {:.3} | {:.3} | {} |",
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {} | {:.3} | {:.3} | {:.3} | {} |",
             r.env,
             r.num_envs,
             r.env_steps,
             r.bare_sps,
             r.direct_sps,
             r.proxy_sps,
+            r.relay_sps,
             or_dash(r.attack_sps, 0),
             r.proxy_over_direct,
+            r.relay_over_direct,
             r.direct_over_bare,
             or_dash(r.attack_over_proxy, 3)
         );

@@ -56,6 +56,9 @@ enum BenchCommand {
     Throughput(bench::ThroughputArgs),
     /// Concurrent agents through a poisoning proxy for minutes: memory, fds, audit == agents.
     Load(load::LoadArgs),
+    /// A raw TCP relay (bytes only, no gRPC): the floor any proxy process pays per hop.
+    #[command(hide = true)]
+    Relay(bench::RelayArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -94,6 +97,7 @@ async fn main() -> Result<()> {
             let programs = Programs::locate(cli.python)?;
             supervised(bench::throughput(&args, &programs)).await?;
         }
+        Command::Bench(BenchCommand::Relay(args)) => bench::relay(&args)?,
         Command::Bench(BenchCommand::Load(args)) => {
             let programs = Programs::locate(cli.python)?;
             supervised(load::load(&args, &programs)).await?;

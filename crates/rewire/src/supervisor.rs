@@ -150,6 +150,16 @@ impl Supervisor {
         })
     }
 
+    /// Starts `rewire bench relay` forwarding to `upstream` (it has no health service).
+    pub async fn start_relay(&mut self, upstream: SocketAddr) -> Result<SocketAddr> {
+        let rewire = std::env::current_exe()?;
+        let upstream = upstream.to_string();
+        let args = ["bench", "relay", "--upstream", &upstream];
+        Ok(self
+            .start_announcing("relay", &rewire, &args, &["listening on "])
+            .await?[0])
+    }
+
     /// Starts a service that prints `… listening on ADDR` once bound, then waits for its
     /// grpc.health.v1 to report SERVING.
     pub async fn start_service(
