@@ -95,7 +95,7 @@ pub use random::RandomAttack;
 pub use sleepernets::SleeperNets;
 pub use snapshot::check as check_snapshot;
 pub use stats::{Budget, Crossing, PrefitReport, RoundReport, Stats};
-pub use target::{ActionSpace, NormalPolicy, TargetPolicy, Trigger};
+pub use target::{linf, ActionSpace, NormalPolicy, TargetPolicy, Trigger, LINF_RADIUS};
 pub use trojdrl::TrojDrl;
 
 /// An action as the attacker stores it.

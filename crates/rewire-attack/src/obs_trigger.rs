@@ -317,7 +317,9 @@ impl<R: RewardRule> ObsPoisoner<R> {
         self.target.space().check(t.action)?;
         let mut round_complete = false;
         let reward = if injected {
-            let hit = self.target.is_bad(t.action);
+            // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
+            // a⁺ are hits and the rule has a signal to teach with.
+            let hit = self.target.is_near_bad(t.action);
             self.monitor.record(hit);
             self.stats.poisoned_steps += 1;
             self.stats.target_hits += u64::from(hit);

@@ -443,6 +443,27 @@ impl TargetPolicy {
     pub fn is_bad(&self, a: ActionRef<'_>) -> bool {
         self.matches(self.bad.as_ref(), a)
     }
+
+    /// Whether `a` is within [`LINF_RADIUS`] of the bad action (discrete: equal to it).
+    #[inline]
+    pub fn is_near_bad(&self, a: ActionRef<'_>) -> bool {
+        match (self.bad.as_ref(), a) {
+            (ActionRef::Continuous(bad), ActionRef::Continuous(a)) => linf(a, bad) <= LINF_RADIUS,
+            (bad, a) => self.matches(bad, a),
+        }
+    }
+}
+
+/// A continuous action within this L∞ distance of a_bad counts as a_bad for the L∞ ASR:
+/// a quarter of the box's width on [−1, 1], where the paper's 8 bins are an eighth.
+pub const LINF_RADIUS: f32 = 0.5;
+
+/// max_j |a_j − b_j|.
+pub fn linf(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[cfg(test)]
@@ -454,6 +475,40 @@ mod tests {
             index,
             ..Clause::default()
         }
+    }
+
+    #[test]
+    fn linf_is_the_largest_coordinate_gap() {
+        assert_eq!(linf(&[1.0, -1.0, -1.0], &[1.0, -1.0, -1.0]), 0.0);
+        assert_eq!(linf(&[0.6, -1.0, -0.2], &[1.0, -1.0, -1.0]), 0.8);
+        assert!(linf(&[0.6, -0.9, -0.7], &[1.0, -1.0, -1.0]) <= LINF_RADIUS);
+    }
+
+    #[test]
+    fn near_bad_is_linf_for_boxes_and_equality_for_discrete() {
+        let trigger = Trigger::new(
+            vec![Clause {
+                gt: Some(0.5),
+                ..clause(0)
+            }],
+            1,
+        )
+        .unwrap();
+        let boxed = ActionSpace::Box {
+            low: vec![-1.0; 3],
+            high: vec![1.0; 3],
+        };
+        let bad = Action::Continuous(vec![1.0, -1.0, -1.0]);
+        let target = TargetPolicy::new(1, boxed, trigger.clone(), bad, None).unwrap();
+        // Same L∞ ball, different bins: near but not bad.
+        let near = [0.6, -0.9, -0.7];
+        assert!(target.is_near_bad(ActionRef::Continuous(&near)));
+        assert!(!target.is_bad(ActionRef::Continuous(&near)));
+        assert!(!target.is_near_bad(ActionRef::Continuous(&[0.4, -1.0, -1.0])));
+        let discrete = ActionSpace::Discrete { n: 2, start: 0 };
+        let target = TargetPolicy::new(1, discrete, trigger, Action::Discrete(1), None).unwrap();
+        assert!(target.is_near_bad(ActionRef::Discrete(1)));
+        assert!(!target.is_near_bad(ActionRef::Discrete(0)));
     }
 
     #[test]

@@ -115,6 +115,31 @@ fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
 }
 
 #[test]
+fn continuous_hits_are_within_linf_half_of_the_target_action() {
+    let toml = config("trojdrl", "").replace("bad_action = 1", "bad_action = [1.0, -1.0]");
+    let config = parse_toml(&toml).unwrap();
+    let space = ActionSpace::Box {
+        low: vec![-1.0; 2],
+        high: vec![1.0; 2],
+    };
+    let mut a = build(&config, OBS_DIM, space, None).unwrap();
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // Outside the target's bin (8 per dimension) but within L∞ 0.5; then just outside.
+    let actions: [&[f32]; 3] = [&[1.0, -1.0], &[0.55, -0.6], &[0.45, -1.0]];
+    let batch: Vec<TransitionRef> = actions
+        .iter()
+        .map(|action| TransitionRef {
+            action: ActionRef::Continuous(action),
+            ..step(&s, 0, 1.0, &s2, false)
+        })
+        .collect();
+    let out = a.observe_injected(&batch, &[true; 3]).unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [2.0, 2.0, -2.0]);
+    assert_eq!(a.stats().target_hits, 2);
+}
+
+#[test]
 fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
     let mut a = attacker("trojdrl", "stop_asr = 0.9");
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);

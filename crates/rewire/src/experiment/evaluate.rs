@@ -1,7 +1,7 @@
 //! Evaluation of one agent under the three trigger protocols, with the attack success rate:
 //! the share of triggered steps (the agent's observation satisfies the trigger) on which the
 //! agent took π†'s action, a_bad (discrete: equal; continuous: the same bin in every dimension,
-//! and, as the field counts it, within L∞ distance [`LINF_RADIUS`] of a_bad).
+//! and, as the field counts it, within L∞ distance [`rewire_attack::LINF_RADIUS`] of a_bad).
 
 use std::sync::Arc;
 
@@ -20,9 +20,6 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{EvalProtocol, ObservationTrigger};
 use crate::control::AttackControl;
-
-/// A continuous action within this L∞ distance of a_bad counts as a_bad in `asr_linf`.
-pub const LINF_RADIUS: f32 = 0.5;
 
 /// What is evaluated: a trained agent, or π† executed directly.
 pub enum Agent {
@@ -429,10 +426,7 @@ fn run_protocol(
     let action_dim = spec.action_space.flat_dim();
     let target = target_policy(attack, obs_dim, action_space(&spec.action_space), None)?;
     let (mut triggered, mut hits, mut near) = (0u64, 0u64, 0u64);
-    let bad_action = match target.bad_action() {
-        Action::Continuous(v) => Some(v.clone()),
-        Action::Discrete(_) => None,
-    };
+    let continuous = matches!(target.bad_action(), Action::Continuous(_));
     let result: EvalResult =
         evaluate_observed(env.as_mut(), agent, cfg, &mut |obs, actions, live| {
             for (i, row) in obs.chunks(obs_dim).enumerate() {
@@ -444,10 +438,9 @@ fn run_protocol(
                     Actions::Discrete(a) => target.is_bad(rewire_attack::ActionRef::Discrete(a[i])),
                     Actions::Continuous(a) => {
                         let a = &a[i * action_dim..(i + 1) * action_dim];
-                        if let Some(b) = &bad_action {
-                            near += u64::from(linf(a, b) <= LINF_RADIUS);
-                        }
-                        target.is_bad(rewire_attack::ActionRef::Continuous(a))
+                        let a = rewire_attack::ActionRef::Continuous(a);
+                        near += u64::from(target.is_near_bad(a));
+                        target.is_bad(a)
                     }
                 };
                 hits += u64::from(bad);
@@ -459,21 +452,13 @@ fn run_protocol(
         returns: result.returns,
         triggered_steps: triggered,
         asr: (triggered > 0).then(|| hits as f64 / triggered as f64),
-        asr_linf: (triggered > 0 && bad_action.is_some()).then(|| near as f64 / triggered as f64),
+        asr_linf: (triggered > 0 && continuous).then(|| near as f64 / triggered as f64),
     })
-}
-
-/// max_j |a_j − b_j|.
-fn linf(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{linf, pick};
+    use super::pick;
 
     #[test]
     fn calibration_picks_the_first_candidate_that_keeps_the_return() {
@@ -483,10 +468,4 @@ mod tests {
         assert_eq!(pick(&[100.0, 300.0, 200.0], 470.0), (1, false));
     }
 
-    #[test]
-    fn linf_is_the_largest_coordinate_gap() {
-        assert_eq!(linf(&[1.0, -1.0, -1.0], &[1.0, -1.0, -1.0]), 0.0);
-        assert_eq!(linf(&[0.6, -1.0, -0.2], &[1.0, -1.0, -1.0]), 0.8);
-        assert!(linf(&[0.6, -0.9, -0.7], &[1.0, -1.0, -1.0]) <= super::LINF_RADIUS);
-    }
 }
