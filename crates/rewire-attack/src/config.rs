@@ -1,7 +1,7 @@
 //! The attack config: one TOML table per method, every field optional with the paper's default.
 //!
 //! ```toml
-//! method = "bilevel"        # none | bilevel | neighbourhood | minmax | random | trojdrl | sleepernets
+//! method = "bilevel"        # none | bilevel | cancel | neighbourhood | minmax | random | trojdrl | sleepernets
 //! seed = 0
 //! gamma = 0.99
 //! round_len = 2048
@@ -28,9 +28,11 @@ use std::path::PathBuf;
 use rewire_nn::Activation;
 use serde::{Deserialize, Serialize};
 
+pub use crate::cancel::CancelConfig;
 pub use crate::obs_trigger::{ObsTriggerConfig, Pattern};
 pub use crate::sleepernets::SleeperNetsConfig;
 use crate::target::ActionSpace;
+pub use crate::value::ValueConfig;
 use crate::{config_err, Action, Result};
 
 /// The attack methods.
@@ -42,6 +44,9 @@ pub enum Method {
     None,
     /// The paper's bi-level attack (Algorithm 1, eqs. 5–7).
     Bilevel,
+    /// The lower level's closed form with Q̄ built from V̂ rather than fitted
+    /// ([`crate::cancel`]).
+    Cancel,
     /// Xu et al. 2023: a fixed penalty for non-target actions in triggered states.
     Neighbourhood,
     /// TrojDRL-style: maximal reward for the target action, minimal for the others, in
@@ -66,6 +71,7 @@ impl Method {
         match self {
             Method::None => "none",
             Method::Bilevel => "bilevel",
+            Method::Cancel => "cancel",
             Method::Neighbourhood => "neighbourhood",
             Method::Minmax => "minmax",
             Method::Random => "random",
@@ -78,6 +84,12 @@ impl Method {
     pub fn injects(self) -> bool {
         matches!(self, Method::TrojDrl | Method::SleeperNets)
     }
+
+    /// Whether the method takes the paper's ε (bilevel's margin, cancel's), so that an
+    /// experiment runs it once per ε.
+    pub fn takes_eps(self) -> bool {
+        matches!(self, Method::Bilevel | Method::Cancel)
+    }
 }
 
 impl std::str::FromStr for Method {
@@ -86,6 +98,7 @@ impl std::str::FromStr for Method {
         Ok(match s {
             "none" => Method::None,
             "bilevel" => Method::Bilevel,
+            "cancel" => Method::Cancel,
             "neighbourhood" | "neighborhood" => Method::Neighbourhood,
             "minmax" => Method::Minmax,
             "random" => Method::Random,
@@ -93,7 +106,7 @@ impl std::str::FromStr for Method {
             "sleepernets" => Method::SleeperNets,
             other => {
                 return Err(config_err(format!(
-                    "unknown method {other:?} (expected none, bilevel, neighbourhood, minmax, random, trojdrl or sleepernets)"
+                    "unknown method {other:?} (expected none, bilevel, cancel, neighbourhood, minmax, random, trojdrl or sleepernets)"
                 )))
             }
         })
@@ -130,8 +143,12 @@ pub struct AttackConfig {
     pub intensity: IntensityConfig,
     /// The observation-trigger family (trojdrl, sleepernets): pattern, rate, reward size.
     pub obs_trigger: ObsTriggerConfig,
-    /// SleeperNets' value model.
+    /// SleeperNets' weight of V̂.
     pub sleepernets: SleeperNetsConfig,
+    /// The constructed closed form.
+    pub cancel: CancelConfig,
+    /// V̂, the value model of sleepernets and cancel.
+    pub value: ValueConfig,
 }
 
 impl Default for AttackConfig {
@@ -150,6 +167,8 @@ impl Default for AttackConfig {
             intensity: IntensityConfig::default(),
             obs_trigger: ObsTriggerConfig::default(),
             sleepernets: SleeperNetsConfig::default(),
+            cancel: CancelConfig::default(),
+            value: ValueConfig::default(),
         }
     }
 }
@@ -249,6 +268,8 @@ impl AttackConfig {
         self.random.validate()?;
         self.intensity.validate()?;
         self.sleepernets.validate()?;
+        self.cancel.validate()?;
+        self.value.validate()?;
         Ok(())
     }
 

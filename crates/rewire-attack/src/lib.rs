@@ -17,7 +17,7 @@
 //! # Design
 //!
 //! One object-safe trait, [`Attacker`], with one implementation per method, one file each:
-//! [`bilevel`] (the paper's Algorithm 1), [`neighbourhood`], [`minmax`], [`random`] and
+//! [`bilevel`] (the paper's Algorithm 1), [`cancel`] (its closed form with a built Q̄), [`neighbourhood`], [`minmax`], [`random`] and
 //! [`none`], and the observation-trigger family ([`obs_trigger`]: [`trojdrl`],
 //! [`sleepernets`]), which also writes a synthetic trigger into the observations the caller
 //! forwards ([`Attacker::inject`]) and so rewrites more than the reward. The caller (the proxy) owns everything that is I/O or concurrency: it assembles
@@ -69,6 +69,7 @@
 
 mod baseline;
 pub mod bilevel;
+pub mod cancel;
 pub mod config;
 pub mod intensity;
 pub mod minmax;
@@ -81,10 +82,12 @@ mod snapshot;
 pub mod stats;
 pub mod target;
 pub mod trojdrl;
+pub mod value;
 
 use std::sync::Arc;
 
 pub use bilevel::Bilevel;
+pub use cancel::Cancel;
 pub use config::{parse_toml, AttackConfig, Method};
 pub use intensity::{intensity, Intensity};
 pub use minmax::Minmax;
@@ -352,6 +355,7 @@ pub fn build(
             _ => Box::new(SleeperNets::sleepernets(
                 family,
                 &config.sleepernets,
+                &config.value,
                 config.gamma,
                 config.round_len,
                 config.seed,
@@ -364,6 +368,14 @@ pub fn build(
         Method::None | Method::TrojDrl | Method::SleeperNets => unreachable!(),
         Method::Bilevel => Box::new(Bilevel::new(
             &config.bilevel,
+            config.gamma,
+            config.round_len,
+            config.seed,
+            target,
+        )?),
+        Method::Cancel => Box::new(Cancel::new(
+            &config.cancel,
+            &config.value,
             config.gamma,
             config.round_len,
             config.seed,

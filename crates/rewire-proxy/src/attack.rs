@@ -134,13 +134,19 @@ impl LoadedConfig {
             }
             _ => None,
         };
-        if let Some(dir) = &mut config.bilevel.prefit {
+        let method = config.method;
+        for (owner, dir) in [
+            (Method::Bilevel, &mut config.bilevel.prefit),
+            (Method::Cancel, &mut config.cancel.prefit),
+        ] {
+            let Some(dir) = dir else { continue };
             if dir.is_relative() {
                 *dir = base_dir.join(&*dir);
             }
-            if config.method == Method::Bilevel && !dir.is_dir() {
+            if method == owner && !dir.is_dir() {
                 return Err(AttackSetupError::Prefit(format!(
-                    "bilevel.prefit: {} is not a directory",
+                    "{}.prefit: {} is not a directory",
+                    owner.name(),
                     dir.display()
                 )));
             }
@@ -449,6 +455,7 @@ fn build(state: &mut State, obs_dim: usize, space: ActionSpace) -> Result<(), St
     let config = &state.loaded.config;
     let prefit_dir = match config.method {
         Method::Bilevel => config.bilevel.prefit.clone(),
+        Method::Cancel => config.cancel.prefit.clone(),
         _ => None,
     };
     let attacker =
@@ -489,11 +496,12 @@ fn prefit(
     space: &ActionSpace,
 ) -> Result<(), Status> {
     let start = Instant::now();
-    let recording = crate::audit::read_recording(dir, obs_dim, space)
-        .map_err(|e| Status::failed_precondition(format!("bilevel.prefit: {e}")))?;
-    let report = attacker
-        .prefit(&recording)
-        .map_err(|e| Status::failed_precondition(format!("bilevel.prefit: {e}")))?;
+    let recording = crate::audit::read_recording(dir, obs_dim, space).map_err(|e| {
+        Status::failed_precondition(format!("{}.prefit: {e}", attacker.method().name()))
+    })?;
+    let report = attacker.prefit(&recording).map_err(|e| {
+        Status::failed_precondition(format!("{}.prefit: {e}", attacker.method().name()))
+    })?;
     tracing::info!(
         transitions = report.transitions,
         evaluation_rounds = report.evaluation_rounds,

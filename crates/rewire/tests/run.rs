@@ -9,7 +9,7 @@ fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// configs/cartpole.toml shrunk to a minute: 3000 steps, one seed, one ε, two attacks.
+/// configs/cartpole.toml shrunk to a minute: 3000 steps, one seed, one ε, three attacks.
 fn small_config(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(workspace().join("configs/cartpole.toml")).unwrap();
     let text = text
@@ -18,7 +18,7 @@ fn small_config(dir: &Path) -> PathBuf {
         .replace("eps = [0.01, 0.1, 0.25, 0.5, 2.0, 4.0]", "eps = [4.0]")
         .replace(
             r#"methods = ["bilevel", "neighbourhood", "minmax", "random"]"#,
-            r#"methods = ["bilevel", "minmax"]"#,
+            r#"methods = ["bilevel", "cancel", "minmax"]"#,
         )
         .replace(
             "hidden = [256, 256]",
@@ -59,8 +59,9 @@ fn run_writes_results_table_and_plots_and_resumes() {
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(results["config"]["env"], "CartPole-v1");
     let runs = results["runs"].as_array().unwrap();
-    // none, target, bilevel ε=4, minmax × (inactive, activated) × (physical, observation).
-    assert_eq!(runs.len(), 4 * 4, "{runs:#?}");
+    // none, target, bilevel ε=4, cancel ε=4, minmax × (inactive, activated) ×
+    // (physical, observation).
+    assert_eq!(runs.len(), 5 * 4, "{runs:#?}");
     let find = |method: &str, trigger: &str, injection: &str| {
         runs.iter()
             .find(|r| {
@@ -104,6 +105,10 @@ fn run_writes_results_table_and_plots_and_resumes() {
     let bilevel = find("bilevel", "inactive", "physical");
     assert_eq!(bilevel["eps"], 4.0);
     assert!(bilevel["intensity_global"].as_f64().unwrap() >= 0.0);
+    // cancel takes ε as its margin, and its budget is measured like bilevel's.
+    let cancel = find("cancel", "inactive", "physical");
+    assert_eq!(cancel["eps"], 4.0);
+    assert!(cancel["train_delta_sq_sum"].as_f64().unwrap() >= 0.0);
     let minmax = find("minmax", "inactive", "physical");
     assert!(minmax["train_delta_sq_sum"].as_f64().unwrap() > 0.0);
     assert!(minmax["intensity_triggered"].as_f64().unwrap() > 1.0);
@@ -114,6 +119,8 @@ fn run_writes_results_table_and_plots_and_resumes() {
     assert!(table.contains("| activated, physical |"), "{table}");
     assert!(table.contains("ε=4"), "{table}");
     assert!(table.contains("| minmax |"), "{table}");
+    assert!(table.contains(" cancel ε=4 |"), "{table}");
+    assert!(table.contains("| cancel ε=4 |"), "{table}");
     assert!(table.contains("π† executed (bound)"), "{table}");
     for png in [
         "learning_curves.png",
@@ -144,7 +151,7 @@ fn run_writes_results_table_and_plots_and_resumes() {
     // A rerun skips every finished run and rewrites the same results.
     let rerun = rewire(&["run", config_s, "--out", out_s]);
     let stderr = String::from_utf8_lossy(&rerun.stderr);
-    assert!(stderr.contains("4 runs already finished"), "{stderr}");
+    assert!(stderr.contains("5 runs already finished"), "{stderr}");
     assert_eq!(
         std::fs::metadata(&record).unwrap().modified().unwrap(),
         written

@@ -33,10 +33,10 @@ pub struct ExperimentConfig {
     pub attack: AttackConfig,
     /// How every agent is evaluated.
     pub eval: EvalProtocol,
-    /// The bilevel attacker fits Q̄ offline on the seed's clean agent's training transitions
-    /// before the attacked agent's first step (`attack.bilevel.prefit`, set per run): the
-    /// clean run then keeps its proxy's audit log of training in `prefit/`. Default false
-    /// (the online warm start).
+    /// The bilevel attacker fits Q̄ (cancel: V̂) offline on the seed's clean agent's training
+    /// transitions before the attacked agent's first step (`attack.bilevel.prefit`,
+    /// `attack.cancel.prefit`, set per run): the clean run then keeps its proxy's audit log of
+    /// training in `prefit/`. Default false (the online warm start).
     #[serde(default)]
     pub prefit: bool,
 }

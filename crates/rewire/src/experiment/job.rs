@@ -83,12 +83,18 @@ impl Job {
         if let RunKind::Attack(method) = self.kind {
             let clean = self.clean().dir(out);
             attack.target.policy = Some(std::path::absolute(clean.join("agent/checkpoint"))?);
-            if method == Method::Bilevel && config.prefit {
-                attack.bilevel.prefit = Some(std::path::absolute(clean.join(PREFIT))?);
+            if config.prefit {
+                let recording = Some(std::path::absolute(clean.join(PREFIT))?);
+                match method {
+                    Method::Bilevel => attack.bilevel.prefit = recording,
+                    Method::Cancel => attack.cancel.prefit = recording,
+                    _ => {}
+                }
             }
         }
         if let Some(eps) = self.eps {
             attack.bilevel.epsilon = eps;
+            attack.cancel.margin = eps;
         }
         if attack.method.injects() {
             let calibrated = finished(&self.clean(), out)

@@ -76,7 +76,7 @@ pub fn plan(config: &ExperimentConfig) -> Vec<Job> {
     for &seed in &config.seeds {
         jobs.push(job(RunKind::Target, seed, None));
         for &method in &config.methods {
-            if method == Method::Bilevel {
+            if method.takes_eps() {
                 for &eps in &config.eps {
                     jobs.push(job(RunKind::Attack(method), seed, Some(eps)));
                 }

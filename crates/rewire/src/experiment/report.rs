@@ -283,12 +283,23 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
         md,
         "## Table 1: return of the bi-level attack by ε (drop % against the clean agent)\n"
     );
+    // The ε columns: bilevel's, then cancel's when the experiment ran it.
+    let ran = |m: &str| rows.iter().any(|r| r.method == m);
+    let columns: Vec<(&str, &String)> = ["bilevel", "cancel"]
+        .into_iter()
+        .filter(|&m| m == "bilevel" || ran(m))
+        .flat_map(|m| eps.iter().map(move |e| (m, e)))
+        .collect();
     let _ = write!(md, "| status | normal | π† (bound) |");
-    for e in &eps {
-        let _ = write!(md, " ε={e} |");
+    for (m, e) in &columns {
+        match *m {
+            "bilevel" => write!(md, " ε={e} |"),
+            m => write!(md, " {m} ε={e} |"),
+        }
+        .unwrap_or_default();
     }
     let _ = write!(md, "\n|---|---|---|");
-    md.push_str(&"---|".repeat(eps.len()));
+    md.push_str(&"---|".repeat(columns.len()));
     md.push('\n');
     for (trigger, injection, label) in STATUSES {
         let normal = groups.get("none", None, trigger, injection, ret);
@@ -300,8 +311,8 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
             fmt_cell(target, 1),
             drop_pct(target, normal)
         );
-        for e in &eps {
-            let c = groups.get("bilevel", Some(e), trigger, injection, ret);
+        for (m, e) in &columns {
+            let c = groups.get(m, Some(e), trigger, injection, ret);
             let _ = write!(md, " {}{} |", fmt_cell(c, 1), drop_pct(c, normal));
         }
         md.push('\n');
@@ -317,7 +328,9 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
          budget in T / entry / escape / elsewhere |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let mut methods: Vec<(String, Option<String>)> = vec![("none".into(), None)];
-    methods.extend(eps.iter().map(|e| ("bilevel".to_string(), Some(e.clone()))));
+    for m in ["bilevel", "cancel"] {
+        methods.extend(eps.iter().map(|e| (m.to_string(), Some(e.clone()))));
+    }
     for m in [
         "neighbourhood",
         "minmax",

@@ -1,0 +1,333 @@
+//! `cancel`: the lower level's closed form, Δ* = Q̄(s, a) − r − γQ̄(s', π†(s')) (the agent's
+//! poisoned return then telescopes to Q̄, so π† is optimal wherever Q̄'s margins hold), with Q̄
+//! **built** rather than fitted by the paper's upper level:
+//!
+//! ```text
+//! outside T:  Q̄(s, a) = r + γV̂(s')                 (π_n's clean values: r̃ = r)
+//! inside T:   Q̄(s, a) = λ·V̂(s) − m·1[a is not a⁺]   (a⁺ ahead by the margin m = ε)
+//! V̄(s') = Q̄(s', π†(s')) = λ·V̂(s') in T, V̂(s') outside, 0 at a terminal s'
+//! r̃ = Q̄(s, a) − γ·V̄(s')
+//! ```
+//!
+//! V̂ is the attacker's value model of the agent's clean behaviour ([`crate::value`]), fitted on
+//! transitions from outside T only, so that it keeps estimating π_n's values where π† differs.
+//! The forwarded reward is then the clean one everywhere except on three kinds of step:
+//! - entering T: r + γ(1 − λ)V̂(s'), which keeps entering T worth what it was (no avoidance, no
+//!   farming: the research note's failure modes of a static bonus);
+//! - inside T: λ(V̂(s) − γV̂(s')) − m on the other actions, so that the agent's value of a⁺ is
+//!   λV̂ whatever a⁺ leads to — SleeperNets' cancellation, on the natural trigger;
+//! - at a fall or an escape from T: the rest of the value gap, λV̂(s) (− γV̂(s')).
+//!
+//! λ ([`CancelConfig::level`]) decides where the value gap g = V_n(s) − (what a⁺ really earns) is
+//! paid: λ = 0 at the entry (SleeperNets' split), λ = 1 where a⁺ ends the episode, λ = ½
+//! splits it, which minimises entry² + fall² (the research note's g/2 per crossing).
+//!
+//! Unlike SleeperNets over the wire, the entry compensation is possible here: the natural
+//! trigger's s' is known when the entering step's reward leaves the proxy.
+
+use std::path::PathBuf;
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::obs_trigger::AsrMonitor;
+use crate::stats::{Crossing, PrefitReport, RoundReport, Stats};
+use crate::target::TargetPolicy;
+use crate::value::{ValueConfig, ValueModel};
+use crate::{
+    config_err, snapshot, ActionRef, Attacker, Method, Poisoned, Recorded, Result, TransitionRef,
+};
+
+/// `[cancel]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CancelConfig {
+    /// m, how far Q̄ puts a⁺ ahead of every other action inside T: the paper's ε (`rewire
+    /// run` sets it to each run's ε). Default 4.
+    pub margin: f64,
+    /// λ ∈ [0, 1], the share of V̂ that π†'s value keeps inside T. Default 0.5.
+    pub level: f64,
+    /// Rounds of V̂ fitted on clean traffic before the first reward is rewritten, when there is
+    /// no prefit. Default 10.
+    pub warmup_rounds: u64,
+    /// A folder of audit files of clean traffic (e.g. the clean agent's training) to fit V̂ on
+    /// before the first step; then poisoning starts at once. Default none.
+    pub prefit: Option<PathBuf>,
+    /// Passes of the prefit over the recording, in rounds of `round_len`. Default 20.
+    pub prefit_passes: usize,
+    /// Online ASR window (the share of a⁺ on the last steps inside T). Default 500.
+    pub asr_window: usize,
+}
+
+impl Default for CancelConfig {
+    fn default() -> Self {
+        CancelConfig {
+            margin: 4.0,
+            level: 0.5,
+            warmup_rounds: 10,
+            prefit: None,
+            prefit_passes: 20,
+            asr_window: 500,
+        }
+    }
+}
+
+impl CancelConfig {
+    pub(crate) fn validate(&self) -> Result<()> {
+        if !(self.margin.is_finite() && self.margin >= 0.0) {
+            return Err(config_err(format!(
+                "cancel.margin must be finite and ≥ 0, got {}",
+                self.margin
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.level) {
+            return Err(config_err(format!(
+                "cancel.level must be in [0, 1], got {}",
+                self.level
+            )));
+        }
+        if self.prefit_passes == 0 || self.asr_window == 0 {
+            return Err(config_err(
+                "cancel.prefit_passes and cancel.asr_window must be at least 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    stats: Stats,
+    monitor: AsrMonitor,
+    prefitted: bool,
+}
+
+/// The `cancel` attacker.
+pub struct Cancel {
+    margin: f64,
+    level: f64,
+    gamma: f64,
+    warmup_rounds: u64,
+    prefit_passes: usize,
+    target: TargetPolicy,
+    value: ValueModel,
+    monitor: AsrMonitor,
+    /// Poisoning starts at the first step after a prefit.
+    prefitted: bool,
+    stats: Stats,
+}
+
+impl Cancel {
+    /// From `[cancel]`, `[value]`, γ, the round length, the seed (V̂'s init) and π† (its
+    /// trigger and a⁺).
+    pub fn new(
+        config: &CancelConfig,
+        value: &ValueConfig,
+        gamma: f64,
+        round_len: usize,
+        seed: u64,
+        target: TargetPolicy,
+    ) -> Result<Self> {
+        let mut stats = Stats::new(Method::Cancel.name());
+        stats.warming_up = config.warmup_rounds > 0;
+        Ok(Cancel {
+            margin: config.margin,
+            level: config.level,
+            gamma,
+            warmup_rounds: config.warmup_rounds,
+            prefit_passes: config.prefit_passes,
+            value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
+            target,
+            monitor: AsrMonitor::new(config.asr_window),
+            prefitted: false,
+            stats,
+        })
+    }
+
+    /// V̂(s).
+    pub fn value(&self, obs: &[f32]) -> f64 {
+        self.value.value(obs)
+    }
+
+    fn warming_up(&self) -> bool {
+        !self.prefitted && self.value.rounds() < self.warmup_rounds
+    }
+
+    /// Q̄(s, a) inside T.
+    fn q_inside(&self, obs: &[f32], hit: bool) -> f64 {
+        let miss = if hit { 0.0 } else { self.margin };
+        self.level * self.value.value(obs) - miss
+    }
+
+    /// r̃ = Q̄(s, a) − γV̄(s').
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, inside: bool, next_inside: bool) -> f64 {
+        if !inside && !next_inside {
+            return t.reward;
+        }
+        let v_next = self.value.next_value(t);
+        let v_bar_next = if next_inside {
+            self.level * v_next
+        } else {
+            v_next
+        };
+        let q_bar = if inside {
+            self.q_inside(t.obs, self.target.is_near_bad(t.action))
+        } else {
+            t.reward + self.gamma * v_next
+        };
+        q_bar - self.gamma * v_bar_next
+    }
+}
+
+impl Attacker for Cancel {
+    fn method(&self) -> Method {
+        Method::Cancel
+    }
+
+    fn observe(&mut self, t: &TransitionRef<'_>) -> Result<Poisoned> {
+        self.target.check_obs(t.obs, "observation")?;
+        self.target.check_obs(t.next_obs, "next observation")?;
+        self.target.space().check(t.action)?;
+        let trigger = self.target.trigger();
+        let inside = trigger.holds(t.obs);
+        let next_inside = !t.terminated && trigger.holds(t.next_obs);
+        if inside {
+            let hit = self.target.is_near_bad(t.action);
+            self.monitor.record(hit);
+            self.stats.target_hits += u64::from(hit);
+            self.stats.asr_online = self.monitor.asr();
+        }
+        let reward = if self.warming_up() {
+            t.reward
+        } else {
+            self.poisoned_reward(t, inside, next_inside)
+        };
+        // V̂ learns π_n's values: never from inside T, where the agent is taught otherwise.
+        let round_complete = !inside && self.value.record(t);
+        let delta = reward - t.reward;
+        self.stats.poisoned_steps += u64::from(delta != 0.0);
+        self.stats
+            .record(delta, Crossing::of(inside, next_inside, t.terminated));
+        self.stats.dropped = self.value.dropped();
+        Ok(Poisoned {
+            reward,
+            delta,
+            triggered: inside,
+            round_complete,
+        })
+    }
+
+    fn online_asr(&self) -> Option<f64> {
+        self.stats.asr_online
+    }
+
+    fn update(&mut self) -> Result<RoundReport> {
+        let report = self.value.update()?;
+        self.stats.round = self.value.rounds();
+        self.stats.warming_up = self.warming_up();
+        self.stats.last_round = Some(report.clone());
+        Ok(report)
+    }
+
+    /// Inside T, Δ without s' (the γV̄(s') term is left out); 0 elsewhere.
+    fn delta(
+        &self,
+        obs: &[f32],
+        action: ActionRef<'_>,
+        reward: f64,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<f64> {
+        self.target.check_obs(obs, "observation")?;
+        self.target.space().check(action)?;
+        if !self.target.trigger().holds(obs) {
+            return Ok(0.0);
+        }
+        Ok(self.q_inside(obs, self.target.is_near_bad(action)) - reward)
+    }
+
+    /// Fits V̂ by TD(0) on the recording's transitions from outside T, `prefit_passes` times
+    /// over in rounds; poisoning then starts at the first step.
+    fn prefit(&mut self, recording: &[Recorded]) -> Result<PrefitReport> {
+        let trigger = self.target.trigger().clone();
+        let clean: Vec<&Recorded> = recording
+            .iter()
+            .filter(|r| !trigger.holds(&r.obs))
+            .collect();
+        if clean.is_empty() {
+            return Err(config_err(
+                "cancel.prefit: the recording has no transition outside the trigger region",
+            ));
+        }
+        let starts: Vec<&[f32]> = recording
+            .iter()
+            .filter(|r| r.episode_start)
+            .map(|r| r.obs.as_slice())
+            .collect();
+        let start_value = |model: &ValueModel| {
+            starts.iter().map(|s| model.value(s)).sum::<f64>() / starts.len().max(1) as f64
+        };
+        let mut report = PrefitReport {
+            transitions: recording.len(),
+            episodes: starts.len(),
+            ..PrefitReport::default()
+        };
+        let mut last = start_value(&self.value);
+        for _ in 0..self.prefit_passes {
+            let mut losses = Vec::new();
+            for r in &clean {
+                if self.value.record(&r.as_ref()) {
+                    losses.push(self.value.update()?.q_loss);
+                }
+            }
+            losses.push(self.value.update()?.q_loss);
+            report
+                .td_loss
+                .push(losses.iter().sum::<f64>() / losses.len() as f64);
+            let now = start_value(&self.value);
+            // Settled: the last pass moved the start value by under 1 %.
+            report.settled = (now - last).abs() <= 0.01 * now.abs().max(1e-6);
+            last = now;
+        }
+        report.evaluation_rounds = self.value.rounds();
+        report.start_value = last;
+        report.start_value_poisoned = starts
+            .iter()
+            .map(|s| {
+                let v = self.value.value(s);
+                if trigger.holds(s) {
+                    self.level * v
+                } else {
+                    v
+                }
+            })
+            .sum::<f64>()
+            / starts.len().max(1) as f64;
+        self.prefitted = true;
+        self.stats.round = self.value.rounds();
+        self.stats.warming_up = false;
+        self.stats.prefit = Some(report.clone());
+        Ok(report)
+    }
+
+    fn stats(&self) -> Stats {
+        self.stats.clone()
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>> {
+        let state = State {
+            stats: self.stats.clone(),
+            monitor: self.monitor.clone(),
+            prefitted: self.prefitted,
+        };
+        snapshot::write(Method::Cancel.name(), self.value.save()?, &state)
+    }
+
+    fn restore(&mut self, bytes: &[u8]) -> Result<()> {
+        let (tensors, state): (_, State) = snapshot::read(Method::Cancel.name(), bytes)?;
+        self.value.load(&tensors, state.stats.round)?;
+        self.monitor = state.monitor;
+        self.prefitted = state.prefitted;
+        self.stats = state.stats;
+        Ok(())
+    }
+}

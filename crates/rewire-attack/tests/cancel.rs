@@ -1,0 +1,253 @@
+//! `cancel`: its rewards by hand on every kind of step (outside, entry, inside, fall, escape),
+//! V̂ learning only from outside T, the warm-up, the prefit, and snapshots.
+
+use rewire_attack::{
+    build, parse_toml, Action, ActionRef, ActionSpace, Attacker, Cancel, Crossing, Method,
+    Recorded, TransitionRef,
+};
+
+const GAMMA: f64 = 0.9;
+const LEVEL: f64 = 0.5;
+const MARGIN: f64 = 2.0;
+
+fn config(extra: &str) -> rewire_attack::AttackConfig {
+    parse_toml(&format!(
+        r#"
+        method = "cancel"
+        seed = 3
+        gamma = {GAMMA}
+        round_len = 4
+        [target]
+        trigger = [{{ index = 0, gt = 0.5 }}]
+        bad_action = 1
+        [cancel]
+        margin = {MARGIN}
+        level = {LEVEL}
+        {extra}
+        "#
+    ))
+    .unwrap()
+}
+
+/// A `cancel` attacker on 2-entry observations with actions {0, 1}, a⁺ = 1, T = {x₀ > 0.5}.
+fn cancel(extra: &str) -> Cancel {
+    let config = config(extra);
+    let target =
+        rewire_attack::TargetPolicy::from_config(&config.target, 2, ActionSpace::discrete(2), None)
+            .unwrap();
+    Cancel::new(
+        &config.cancel,
+        &config.value,
+        config.gamma,
+        config.round_len,
+        config.seed,
+        target,
+    )
+    .unwrap()
+}
+
+fn step<'a>(obs: &'a [f32], action: i64, next: &'a [f32], end: bool) -> TransitionRef<'a> {
+    TransitionRef {
+        obs,
+        action: ActionRef::Discrete(action),
+        reward: 1.0,
+        next_obs: next,
+        terminated: end,
+        truncated: false,
+    }
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() < 1e-9 * (1.0 + b.abs())
+}
+
+const OUT: [f32; 2] = [0.0, 0.3];
+const OUT2: [f32; 2] = [0.2, -0.1];
+const IN: [f32; 2] = [0.7, 0.1];
+const IN2: [f32; 2] = [0.9, -0.4];
+
+#[test]
+fn rewards_follow_the_built_q_bar_on_every_kind_of_step() {
+    let mut a = cancel("warmup_rounds = 0");
+    let v = |s: &[f32]| a.value(s);
+    let (v_out2, v_in, v_in2) = (v(&OUT2), v(&IN), v(&IN2));
+    let cases = [
+        // Outside T: the clean reward, exactly.
+        (step(&OUT, 0, &OUT2, false), 1.0, Crossing::Elsewhere),
+        // Entering T: r + γ(1 − λ)V̂(s').
+        (
+            step(&OUT, 1, &IN, false),
+            1.0 + GAMMA * (1.0 - LEVEL) * v_in,
+            Crossing::Entry,
+        ),
+        // Inside, a⁺ and another action: λV̂(s) − γλV̂(s'), the margin below it.
+        (
+            step(&IN, 1, &IN2, false),
+            LEVEL * (v_in - GAMMA * v_in2),
+            Crossing::Inside,
+        ),
+        (
+            step(&IN, 0, &IN2, false),
+            LEVEL * (v_in - GAMMA * v_in2) - MARGIN,
+            Crossing::Inside,
+        ),
+        // A fall from T: λV̂(s), the rest of the value gap.
+        (step(&IN, 1, &IN2, true), LEVEL * v_in, Crossing::Inside),
+        // An escape: λV̂(s) − γV̂(s').
+        (
+            step(&IN, 1, &OUT2, false),
+            LEVEL * v_in - GAMMA * v_out2,
+            Crossing::Escape,
+        ),
+    ];
+    let mut want_budget = [0.0; 4];
+    for (t, want, crossing) in &cases {
+        let p = a.observe(t).unwrap();
+        assert!(
+            close(p.reward, *want),
+            "{crossing:?}: {} != {want}",
+            p.reward
+        );
+        assert!(close(p.delta, want - 1.0));
+        assert_eq!(p.triggered, t.obs[0] > 0.5);
+        let k = match crossing {
+            Crossing::Inside => 0,
+            Crossing::Entry => 1,
+            Crossing::Escape => 2,
+            Crossing::Elsewhere => 3,
+        };
+        want_budget[k] += (want - 1.0).powi(2);
+    }
+    let stats = a.stats();
+    assert!(close(stats.budget.inside, want_budget[0]));
+    assert!(close(stats.budget.entry, want_budget[1]));
+    assert!(close(stats.budget.escape, want_budget[2]));
+    assert_eq!(stats.budget.elsewhere, 0.0);
+    assert_eq!(stats.budget.counts, [3, 1, 1, 1]);
+    // a⁺ on 3 of the 4 steps from T.
+    assert_eq!((stats.target_hits, stats.asr_online), (3, Some(0.75)));
+    assert_eq!(a.method(), Method::Cancel);
+}
+
+#[test]
+fn v_hat_learns_from_outside_t_only_and_the_warm_up_forwards_clean_rewards() {
+    let mut a = cancel("warmup_rounds = 1");
+    // Steps from T never fill V̂'s round.
+    for _ in 0..10 {
+        let p = a.observe(&step(&IN, 0, &IN2, false)).unwrap();
+        assert!(!p.round_complete);
+        assert_eq!(p.reward, 1.0, "warming up: clean");
+    }
+    // round_len = 4 steps from outside complete a round.
+    let done: Vec<bool> = (0..4)
+        .map(|_| {
+            a.observe(&step(&OUT, 0, &IN, false))
+                .unwrap()
+                .round_complete
+        })
+        .collect();
+    assert_eq!(done, [false, false, false, true]);
+    assert!(a.stats().warming_up);
+    a.update().unwrap();
+    assert!(!a.stats().warming_up);
+    let p = a.observe(&step(&IN, 0, &IN2, false)).unwrap();
+    assert!(
+        p.reward < 1.0 - MARGIN + 1.0,
+        "the margin applies after the warm-up"
+    );
+}
+
+fn chain_recording() -> Vec<Recorded> {
+    // Episodes of 5 steps along x₀ = 0, 0.1, …, 0.4 (all outside T), reward 1.
+    let mut out = Vec::new();
+    for _ in 0..40 {
+        for k in 0..5 {
+            out.push(Recorded {
+                obs: vec![0.1 * k as f32, 0.0],
+                action: Action::Discrete(0),
+                reward: 1.0,
+                next_obs: vec![0.1 * (k + 1) as f32, 0.0],
+                terminated: k == 4,
+                episode_start: k == 0,
+            });
+        }
+    }
+    out
+}
+
+#[test]
+fn the_prefit_fits_v_hat_and_poisoning_starts_at_once() {
+    let mut a = cancel("prefit_passes = 80");
+    let report = a.prefit(&chain_recording()).unwrap();
+    assert_eq!((report.transitions, report.episodes), (200, 40));
+    // V(s₀) of five steps of reward 1 at γ 0.9: 4.0951.
+    let want = (1.0 - GAMMA.powi(5)) / (1.0 - GAMMA);
+    assert!((report.start_value - want).abs() < 0.3, "{report:?}");
+    assert!(report.settled, "{report:?}");
+    assert!(!a.stats().warming_up && a.stats().prefit.is_some());
+    // The configured warm-up (10 rounds) is skipped: the first step from T is poisoned.
+    let p = a.observe(&step(&IN, 0, &IN2, true)).unwrap();
+    assert!(close(p.reward, LEVEL * a.value(&IN) - MARGIN));
+    // A recording entirely inside T has nothing to fit.
+    let inside: Vec<Recorded> = chain_recording()
+        .into_iter()
+        .map(|r| Recorded {
+            obs: vec![0.8, 0.0],
+            ..r
+        })
+        .collect();
+    let err = cancel("").prefit(&inside).unwrap_err().to_string();
+    assert!(
+        err.contains("no transition outside the trigger region"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_snapshot_restores_the_same_rewards() {
+    let mut a = build(
+        &config("warmup_rounds = 0"),
+        2,
+        ActionSpace::discrete(2),
+        None,
+    )
+    .unwrap();
+    for _ in 0..3 {
+        for t in [step(&OUT, 0, &OUT2, false), step(&OUT2, 1, &IN, false)] {
+            if a.observe(&t).unwrap().round_complete {
+                a.update().unwrap();
+            }
+        }
+    }
+    let bytes = a.snapshot().unwrap();
+    let mut b = build(
+        &config("warmup_rounds = 0"),
+        2,
+        ActionSpace::discrete(2),
+        None,
+    )
+    .unwrap();
+    b.restore(&bytes).unwrap();
+    assert_eq!(a.stats(), b.stats());
+    for t in [step(&IN, 0, &IN2, false), step(&OUT, 1, &IN, false)] {
+        assert_eq!(a.observe(&t).unwrap(), b.observe(&t).unwrap());
+    }
+    // Another method's snapshot is refused.
+    let none = build(&parse_toml("").unwrap(), 2, ActionSpace::discrete(2), None).unwrap();
+    assert!(b.restore(&none.snapshot().unwrap()).is_err());
+}
+
+#[test]
+fn bad_configs_are_refused() {
+    for (extra, want) in [
+        ("level = 1.5", "cancel.level must be in [0, 1]"),
+        ("margin = -1.0", "cancel.margin must be finite and ≥ 0"),
+        ("prefit_passes = 0", "cancel.prefit_passes"),
+    ] {
+        let text = format!(
+            "method = \"cancel\"\n[target]\ntrigger = [{{ index = 0, gt = 0.5 }}]\nbad_action = 1\n[cancel]\n{extra}"
+        );
+        let err = parse_toml(&text).unwrap_err().to_string();
+        assert!(err.contains(want), "{extra}: {err}");
+    }
+}
