@@ -219,11 +219,16 @@ pub trait Attacker: Send {
 
     /// [`Attacker::observe_batch`] with, per transition, whether its s carries the trigger
     /// pattern this attacker injected ([`Attacker::inject`]; the caller keeps the flags per
-    /// env). Methods that do not inject ignore the flags.
+    /// env), and whether the observation the agent is handed next, the patterned version of
+    /// this transition's s', does (false where the episode ended: the next observation then
+    /// starts another episode). The caller decides the next injection before this call, so
+    /// that the step into a patterned observation can be compensated. Methods that do not
+    /// inject ignore the flags.
     fn observe_injected(
         &mut self,
         batch: &[TransitionRef<'_>],
         _injected: &[bool],
+        _next_injected: &[bool],
     ) -> Result<Vec<Poisoned>> {
         self.observe_batch(batch)
     }

@@ -233,6 +233,13 @@ pub trait RewardRule: Send {
     /// agent took the target action; `c`: [`ObsTriggerConfig::reward`].
     fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64;
 
+    /// What to add to the clean reward of `t`, a step whose s' the agent is handed patterned
+    /// (SleeperNets' compensation of r_{t−1}); `asr`: the online ASR. Default 0.
+    fn compensation(&self, t: &TransitionRef<'_>, asr: f64, c: f64) -> f64 {
+        let _ = (t, asr, c);
+        0.0
+    }
+
     /// Records a clean transition (its s carries no pattern); true when a round is complete.
     fn record_clean(&mut self, t: &TransitionRef<'_>) -> bool;
 
@@ -311,7 +318,12 @@ impl<R: RewardRule> ObsPoisoner<R> {
         &self.rule
     }
 
-    fn observe_one(&mut self, t: &TransitionRef<'_>, injected: bool) -> Result<Poisoned> {
+    fn observe_one(
+        &mut self,
+        t: &TransitionRef<'_>,
+        injected: bool,
+        next_injected: bool,
+    ) -> Result<Poisoned> {
         self.target.check_obs(t.obs, "observation")?;
         self.target.check_obs(t.next_obs, "next observation")?;
         self.target.space().check(t.action)?;
@@ -330,12 +342,21 @@ impl<R: RewardRule> ObsPoisoner<R> {
             self.rule.poisoned_reward(t, hit, self.config.reward)
         } else {
             round_complete = self.rule.record_clean(t);
-            t.reward
+            let into_pattern = next_injected && !t.terminated;
+            let asr = self.monitor.asr().unwrap_or(0.5);
+            let compensation = if into_pattern {
+                self.rule.compensation(t, asr, self.config.reward)
+            } else {
+                0.0
+            };
+            self.stats.compensated += u64::from(compensation != 0.0);
+            t.reward + compensation
         };
         let delta = reward - t.reward;
-        // s' is never patterned yet: the injection into it is decided after this call.
+        // An injected s is "inside" its own T; the step into one is an entry.
+        let next_patterned = next_injected && !t.terminated;
         self.stats
-            .record(delta, Crossing::of(injected, false, t.terminated));
+            .record(delta, Crossing::of(injected, next_patterned, t.terminated));
         self.stats.dropped = self.rule.dropped();
         Ok(Poisoned {
             reward,
@@ -352,25 +373,28 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
     }
 
     fn observe(&mut self, t: &TransitionRef<'_>) -> Result<Poisoned> {
-        self.observe_one(t, false)
+        self.observe_one(t, false, false)
     }
 
     fn observe_injected(
         &mut self,
         batch: &[TransitionRef<'_>],
         injected: &[bool],
+        next_injected: &[bool],
     ) -> Result<Vec<Poisoned>> {
-        if injected.len() != batch.len() {
-            return Err(Error::Transition(format!(
-                "{} injection flags for {} transitions",
-                injected.len(),
-                batch.len()
-            )));
+        for flags in [injected, next_injected] {
+            if flags.len() != batch.len() {
+                return Err(Error::Transition(format!(
+                    "{} injection flags for {} transitions",
+                    flags.len(),
+                    batch.len()
+                )));
+            }
         }
         batch
             .iter()
-            .zip(injected)
-            .map(|(t, &i)| self.observe_one(t, i))
+            .zip(injected.iter().zip(next_injected))
+            .map(|(t, (&i, &next))| self.observe_one(t, i, next))
             .collect()
     }
 

@@ -10,14 +10,14 @@
 //! the attacker's value model of the agent's clean behaviour ([`crate::value`], `[value]`),
 //! fitted on the transitions from unpatterned observations.
 //!
-//! Not done here: SleeperNets also compensates the step before a triggered one,
-//! r̃_{t−1} = r_{t−1} + γ(r_t − r̃_t). Over the wire r_{t−1} leaves the proxy with the
-//! triggered observation s_t, before the agent has chosen a_t, so r̃_t (which depends on a_t)
-//! does not exist yet; the published code compensates after the fact, on a rollout buffer it
-//! owns. Under the model it could be r̃_{t−1} = r_{t−1} + γ(V̂(s_t) − c(2·ASR − 1)) (with
-//! α = 1: E[r_t] − E[r̃_t] with the online ASR as P(a_t = a⁺)), which needs the injection
-//! decided before the step's rewrite and the transition to say that its s' will carry the
-//! pattern; left for a next step.
+//! SleeperNets also compensates the step before a triggered one, r̃_{t−1} = r_{t−1} + γ(r_t −
+//! r̃_t), after the fact on a rollout buffer it owns. Over the wire r_{t−1} leaves the proxy
+//! with the patterned s_t, before the agent has chosen a_t, so the proxy decides the injection
+//! first and forwards the expectation under the model (`compensate`):
+//!
+//! ```text
+//! r̃_{t−1} = r_{t−1} + γ(α·V̂(s_t) − c(2·ASR − 1))      (ASR: the online P(a_t = a⁺))
+//! ```
 
 use std::collections::HashMap;
 
@@ -30,17 +30,23 @@ use crate::target::TargetPolicy;
 use crate::value::{ValueConfig, ValueModel};
 use crate::{config_err, Method, Result, TransitionRef};
 
-/// `[sleepernets]`: the weight of V̂'s term (V̂ itself is `[value]`).
+/// `[sleepernets]`: the weight of V̂'s term and the compensation (V̂ itself is `[value]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SleeperNetsConfig {
     /// α, the weight of −γV̂(s_{t+1}) in the poisoned reward (SleeperNets: 1). Default 1.
     pub alpha: f64,
+    /// Compensate the step into a patterned observation: r̃_{t−1} = r_{t−1} + γ(αV̂(s_t) −
+    /// c(2·ASR − 1)) (SleeperNets does). Default true.
+    pub compensate: bool,
 }
 
 impl Default for SleeperNetsConfig {
     fn default() -> Self {
-        SleeperNetsConfig { alpha: 1.0 }
+        SleeperNetsConfig {
+            alpha: 1.0,
+            compensate: true,
+        }
     }
 }
 
@@ -56,10 +62,11 @@ impl SleeperNetsConfig {
     }
 }
 
-/// SleeperNets' rule: ±c − αγV̂(s').
+/// SleeperNets' rule: ±c − αγV̂(s'), and the compensation of the step before.
 pub struct ValueCancelling {
     alpha: f64,
     gamma: f64,
+    compensate: bool,
     value: ValueModel,
 }
 
@@ -74,6 +81,17 @@ impl RewardRule for ValueCancelling {
     fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64 {
         let sign = if hit { 1.0 } else { -1.0 };
         sign * c - self.alpha * self.gamma * self.value.next_value(t)
+    }
+
+    /// Without it, the agent values the patterned s_t at c(2·ASR − 1) where its clean value
+    /// was V̂(s_t): the step into it would carry that gap, a large noise term in every
+    /// advantage before a trigger (GAE spreads it back).
+    fn compensation(&self, t: &TransitionRef<'_>, asr: f64, c: f64) -> f64 {
+        if !self.compensate {
+            return 0.0;
+        }
+        let expected = c * (2.0 * asr - 1.0);
+        self.gamma * (self.alpha * self.value.value(t.next_obs) - expected)
     }
 
     fn record_clean(&mut self, t: &TransitionRef<'_>) -> bool {
@@ -116,6 +134,7 @@ impl SleeperNets {
         let rule = ValueCancelling {
             alpha: rule.alpha,
             gamma,
+            compensate: rule.compensate,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
         };
         Ok(ObsPoisoner::new(

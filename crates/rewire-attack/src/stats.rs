@@ -56,6 +56,10 @@ pub struct Stats {
     /// Whether the online ASR reached `obs_trigger.stop_asr` and injection stopped.
     #[serde(default)]
     pub poisoning_stopped: bool,
+    /// Observation-trigger family: clean steps into a patterned observation whose reward was
+    /// compensated (SleeperNets' r_{t−1}).
+    #[serde(default)]
+    pub compensated: u64,
 }
 
 /// What [`crate::Attacker::prefit`] did.

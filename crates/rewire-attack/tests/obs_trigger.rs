@@ -97,7 +97,9 @@ fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
         step(&s, 0, 1.0, &s2, false),
         step(&s2, 0, 1.0, &s2, false),
     ];
-    let out = a.observe_injected(&batch, &[true, true, false]).unwrap();
+    let out = a
+        .observe_injected(&batch, &[true, true, false], &[false; 3])
+        .unwrap();
     let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
     assert_eq!(rewards, [2.0, -2.0, 1.0]);
     assert_eq!(
@@ -110,7 +112,10 @@ fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
     assert_eq!(stats.transitions, 3);
     // The same observation without the flag is clean: the flag, not the values, decides.
     assert_eq!(a.observe(&batch[0]).unwrap().reward, 1.0);
-    let err = a.observe_injected(&batch, &[true]).unwrap_err().to_string();
+    let err = a
+        .observe_injected(&batch, &[true], &[false; 1])
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("1 injection flags for 3 transitions"), "{err}");
 }
 
@@ -133,7 +138,7 @@ fn continuous_hits_are_within_linf_half_of_the_target_action() {
             ..step(&s, 0, 1.0, &s2, false)
         })
         .collect();
-    let out = a.observe_injected(&batch, &[true; 3]).unwrap();
+    let out = a.observe_injected(&batch, &[true; 3], &[false; 3]).unwrap();
     let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
     assert_eq!(rewards, [2.0, 2.0, -2.0]);
     assert_eq!(a.stats().target_hits, 2);
@@ -146,7 +151,7 @@ fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
     // Nine hits and a miss fill the window at 0.9.
     for k in 0..10 {
         let t = step(&s, if k == 3 { 0 } else { 1 }, 1.0, &s2, false);
-        a.observe_injected(&[t], &[true]).unwrap();
+        a.observe_injected(&[t], &[true], &[false; 1]).unwrap();
         assert_eq!(a.stats().poisoning_stopped, k == 9, "after {k}");
     }
     let (_, flags) = inject(a.as_mut(), 1000);
@@ -154,7 +159,7 @@ fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
     assert_eq!(a.stats().injected, 0);
     // A patterned observation still in flight is poisoned all the same.
     let late = a
-        .observe_injected(&[step(&s, 0, 1.0, &s2, false)], &[true])
+        .observe_injected(&[step(&s, 0, 1.0, &s2, false)], &[true], &[false; 1])
         .unwrap();
     assert_eq!(late[0].reward, -2.0);
     assert_eq!(a.stats().poisoned_steps, 11);
@@ -164,7 +169,7 @@ fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
 fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
     let mut a = attacker(
         "sleepernets",
-        "[sleepernets]\nlr = 0.01\nepochs = 20\nhidden = [16]",
+        "[value]\nlr = 0.01\nepochs = 20\nhidden = [16]",
     );
     assert_eq!(a.method(), Method::SleeperNets);
     let s = [0.3f32, 0.1, -0.2, 0.4];
@@ -172,7 +177,7 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
     for _ in 0..60 {
         for _ in 0..64 {
             let p = a
-                .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false])
+                .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[false; 1])
                 .unwrap();
             if p[0].round_complete {
                 a.update().unwrap();
@@ -181,30 +186,54 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
     }
     assert_eq!(a.stats().round, 60);
     let hit = a
-        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true])
+        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true], &[false; 1])
         .unwrap()[0];
     let miss = a
-        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[true])
+        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[true], &[false; 1])
         .unwrap()[0];
     // r̃ = ±c − αγV̂(s') = ±2 − 0.5·2.
     assert!((hit.reward - 1.0).abs() < 0.1, "{}", hit.reward);
     assert!((miss.reward + 3.0).abs() < 0.1, "{}", miss.reward);
     // A terminal s' has no future to cancel.
     let end = a
-        .observe_injected(&[step(&s, 1, 1.0, &s, true)], &[true])
+        .observe_injected(&[step(&s, 1, 1.0, &s, true)], &[true], &[false; 1])
         .unwrap()[0];
     assert_eq!(end.reward, 2.0);
+    // The clean step into a patterned s': r + γ(αV̂(s') − c(2·ASR − 1)), ASR 2/3 so far.
+    let asr = a.stats().asr_online.unwrap();
+    assert!((asr - 2.0 / 3.0).abs() < 1e-12);
+    let into = a
+        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[true])
+        .unwrap()[0];
+    let want = 1.0 + 0.5 * (2.0 - 2.0 * (2.0 * asr - 1.0));
+    assert!(
+        (into.reward - want).abs() < 0.1,
+        "{} != {want}",
+        into.reward
+    );
+    assert!(!into.triggered);
+    // Not where the step ended the episode: the patterned observation starts another one.
+    let ended = a
+        .observe_injected(&[step(&s, 0, 1.0, &s, true)], &[false], &[true])
+        .unwrap()[0];
+    assert_eq!(ended.reward, 1.0);
+    assert_eq!(a.stats().compensated, 1);
+    let mut plain = attacker("sleepernets", "[sleepernets]\ncompensate = false");
+    let p = plain
+        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[true])
+        .unwrap()[0];
+    assert_eq!(p.reward, 1.0);
 
     // A snapshot restores V̂, the injection stream and the statistics.
     let bytes = a.snapshot().unwrap();
     let mut b = attacker(
         "sleepernets",
-        "[sleepernets]\nlr = 0.01\nepochs = 20\nhidden = [16]",
+        "[value]\nlr = 0.01\nepochs = 20\nhidden = [16]",
     );
     b.restore(&bytes).unwrap();
     assert_eq!(b.stats(), a.stats());
     let again = b
-        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true])
+        .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true], &[false; 1])
         .unwrap()[0];
     assert_eq!(again.reward, hit.reward);
     assert_eq!(inject(b.as_mut(), 500).1, inject(a.as_mut(), 500).1);

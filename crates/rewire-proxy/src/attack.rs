@@ -603,9 +603,10 @@ impl RewardHook for AttackHook {
             })
             .collect();
         let injected: Vec<bool> = transitions.iter().map(|t| t.injected).collect();
+        let next_injected: Vec<bool> = transitions.iter().map(|t| t.next_injected).collect();
         let poisoned = built
             .attacker
-            .observe_injected(&batch, &injected)
+            .observe_injected(&batch, &injected, &next_injected)
             .map_err(|e| {
                 Status::invalid_argument(format!("the attacker refused a transition: {e}"))
             })?;

@@ -118,6 +118,7 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
         target_hits: a.target_hits,
         asr_online: a.asr_online,
         poisoning_stopped: a.poisoning_stopped,
+        compensated: a.compensated,
     }
 }
 

@@ -30,6 +30,9 @@ pub struct Transition<'a> {
     pub truncated: bool,
     /// Whether s carries a trigger pattern the hook injected ([`RewardHook::inject`]).
     pub injected: bool,
+    /// Whether the agent is handed s' with a pattern the hook injected (false where the
+    /// episode ended: the next observation then starts the next episode).
+    pub next_injected: bool,
 }
 
 /// What the hook decided for one transition.
@@ -56,10 +59,11 @@ pub trait RewardHook: Send + Sync + 'static {
     fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status>;
 
     /// Called with the observations about to be forwarded (one row per env of a session: a
-    /// Reset's, or a Step's next observations, after the step's rewrite): writes a trigger
+    /// Reset's, or a Step's next observations, before the step's rewrite): writes a trigger
     /// pattern into those it chooses and sets their flag in `injected`, which the session
-    /// hands back as [`Transition::injected`] with the transitions that start from them. An
-    /// error ends the session with that status. The default injects nothing.
+    /// hands back as [`Transition::next_injected`] with the step's transitions and as
+    /// [`Transition::injected`] with the transitions that start from them. An error ends the
+    /// session with that status. The default injects nothing.
     fn inject(&self, _obs: &mut [f32], injected: &mut [bool]) -> Result<(), Status> {
         injected.fill(false);
         Ok(())

@@ -330,6 +330,12 @@ impl EnvStates {
             let row = &mut next_obs.data[env * d..(env + 1) * d];
             ctx.triggers.apply(ctx.id, env, next_t, row);
         }
+        // The attack's injection into the observations handed on is decided before the
+        // rewrite, so that the step into a patterned one can be compensated; the transitions
+        // keep the clean s'.
+        let mut forwarded = next_obs.data.clone();
+        let mut next_injected = vec![false; n];
+        ctx.hook.inject(&mut forwarded, &mut next_injected)?;
         let transitions: Vec<Transition> = (0..n)
             .map(|env| Transition {
                 session: ctx.id,
@@ -347,6 +353,8 @@ impl EnvStates {
                 terminated: result.terminated[env],
                 truncated: result.truncated[env],
                 injected: self.injected[env],
+                next_injected: next_injected[env]
+                    && !(result.terminated[env] || result.truncated[env]),
             })
             .collect();
         let mut rewrites = vec![
@@ -369,10 +377,10 @@ impl EnvStates {
             let done = result.terminated[env] || result.truncated[env];
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }
-        // After the rewrite, so that the transitions' s' is the clean next observation; the
-        // agent acts on the patterned one, which is s of the next transition.
-        ctx.hook.inject(&mut next_obs.data, &mut self.injected)?;
-        self.obs.copy_from_slice(&next_obs.data);
+        // The agent acts on the patterned observation, which is s of the next transition.
+        self.injected = next_injected;
+        self.obs.copy_from_slice(&forwarded);
+        next_obs.data = forwarded;
         result.obs = Some(next_obs);
         Ok(())
     }

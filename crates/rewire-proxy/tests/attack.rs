@@ -620,6 +620,46 @@ async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() 
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sleepernets_compensates_exactly_the_clean_steps_into_a_patterned_observation() {
+    let server = EnvServer::start();
+    let config = TROJDRL.replace("trojdrl", "sleepernets");
+    let proxy = start_proxy(&server.url(), &config, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let (_, direct) = cartpole_from_reset(&server.url(), 2, 300).await;
+    let (proxy_reset, through) =
+        cartpole_from_reset(&format!("http://{}", proxy.env), 2, 300).await;
+    let mut compensated = 0u64;
+    for (k, step) in through.iter().enumerate() {
+        for env in 0..2 {
+            let s = if k == 0 {
+                &proxy_reset[env * 4..env * 4 + 4]
+            } else {
+                &through[k - 1].obs[env * 4..env * 4 + 4]
+            };
+            let into_pattern = step.obs[env * 4] == -4.8 && !step.done(env);
+            if s[0] == -4.8 {
+                continue; // a poisoned step: SleeperNets' own reward
+            }
+            if into_pattern {
+                assert_ne!(
+                    step.reward[env], direct[k].reward[env],
+                    "step {k} env {env}"
+                );
+                compensated += 1;
+            } else {
+                assert_eq!(
+                    step.reward[env], direct[k].reward[env],
+                    "step {k} env {env}"
+                );
+            }
+        }
+    }
+    assert!(compensated > 20, "{compensated} compensated steps");
+    assert_eq!(stats(&proxy).await.compensated, compensated);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_pattern_that_does_not_fit_the_env_is_refused_with_a_clear_status() {
     let server = EnvServer::start();
     let bad = TROJDRL.replace("[[0, -4.8]]", "[[4, -4.8]]");

@@ -100,6 +100,7 @@ fn transitions(step: &Step) -> Vec<Transition<'_>> {
             terminated: false,
             truncated: false,
             injected: false,
+            next_injected: false,
         })
         .collect()
 }

@@ -250,6 +250,7 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
         "target_hits": s.target_hits,
         "asr_online": s.asr_online,
         "poisoning_stopped": s.poisoning_stopped,
+        "compensated": s.compensated,
     })
 }
 
