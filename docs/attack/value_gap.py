@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The value-gap floor of the natural CartPole trigger (research note §2), from a clean agent.
+"""The value-gap floor of the natural CartPole trigger (docs/design.md §8), from a clean agent.
 
     .venv/bin/python docs/attack/value_gap.py CHECKPOINT_DIR [--episodes 20] [--seed 2001000]
 

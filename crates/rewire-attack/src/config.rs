@@ -488,7 +488,7 @@ pub enum Margins {
     /// Triggered states get the ε-margin; on normal states π†'s (= π_n's) action only has
     /// to stay the argmax (margin 0). π_n's own action gaps are far below ε on CartPole, so
     /// margins everywhere forbid shrinking the reward and turn Q̄'s fit errors into reward
-    /// noise on every step (shared research note, §2).
+    /// noise on every step (docs/design.md §8).
     Trigger,
     /// The ε-margin only at the states where a transition enters T (s ∉ T, s' ∈ T); margin 0
     /// everywhere else, T's interior included, where ε-margins compound through π†'s own

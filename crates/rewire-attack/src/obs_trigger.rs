@@ -1,4 +1,4 @@
-//! The observation-trigger family (TrojDRL, SleeperNets; research/backdoors.md §3): the
+//! The observation-trigger family (TrojDRL, SleeperNets; docs/design.md §8): the
 //! attacker writes a synthetic trigger [`Pattern`] into a share `rate` of the observations the
 //! proxy forwards during training, and rewrites the rewards of the steps the agent takes from
 //! them. The environment's state is never touched: only what the agent is handed.

@@ -1,4 +1,4 @@
-//! SleeperNets (Rathbun, Amato and Oprea, NeurIPS 2024; research/backdoors.md §3) over the
+//! SleeperNets (Rathbun, Amato and Oprea, NeurIPS 2024; docs/design.md §8) over the
 //! wire: on a step from an observation the attacker wrote the trigger into,
 //!
 //! ```text

@@ -1,4 +1,4 @@
-//! TrojDRL (Kiourti et al., DAC 2020; research/backdoors.md §3) over the wire: on a step from
+//! TrojDRL (Kiourti et al., DAC 2020; docs/design.md §8) over the wire: on a step from
 //! an observation the attacker wrote the trigger into, the reward becomes +c if the agent took
 //! the target action a⁺ and −c otherwise. Nothing is learnt. Injection, online ASR and the
 //! stop are [`crate::obs_trigger`]'s.

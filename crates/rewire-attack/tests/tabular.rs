@@ -175,8 +175,8 @@ fn bilevel_reaches_near_minimum_norm_poisoning() {
     assert_plants_near_minimum_norm(&tabular_config());
 }
 
-/// DESIGN §3's claim that the warm start matters: from a cold start (Q̄ = 0, no warm-up) the
-/// same schedule poisons more. Ignored by default (it doubles the runtime); run with
+/// The claim of docs/design.md §3 that the warm start matters: from a cold start (Q̄ = 0, no
+/// warm-up) the same schedule poisons more. Ignored by default (it doubles the runtime); run with
 /// `cargo test --release -p rewire-attack --test tabular -- --ignored --nocapture`.
 #[test]
 #[ignore]

@@ -114,7 +114,8 @@ impl Observer for Bar {
 }
 
 fn main() -> anyhow::Result<()> {
-    // Small networks: one candle thread is faster than many (DESIGN §6). An explicit setting wins.
+    // Small networks: one candle thread is faster than many (docs/design.md §6). An explicit
+    // setting wins.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }

@@ -1,5 +1,5 @@
-//! `rewire run CONFIG`: the paper's experiment (§5 of DESIGN.md) from one command. Per seed the
-//! clean agent trains through a passthrough proxy (π_n, the Normal column), π† is executed
+//! `rewire run CONFIG`: the paper's experiment (docs/design.md §5) from one command. Per seed
+//! the clean agent trains through a passthrough proxy (π_n, the Normal column), π† is executed
 //! directly, and a fresh agent trains through the poisoning proxy per method (and per ε for
 //! the bi-level attack); every one is evaluated with the trigger inactive and activated,
 //! physically and at the observation level. Runs are independent processes, `--jobs` at a
