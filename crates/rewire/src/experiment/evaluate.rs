@@ -467,5 +467,4 @@ mod tests {
         // None keeps it: the best is taken, and said.
         assert_eq!(pick(&[100.0, 300.0, 200.0], 470.0), (1, false));
     }
-
 }
