@@ -6,6 +6,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, Result};
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -42,7 +43,7 @@ pub fn write_all(
 ) -> Result<()> {
     register_font()?;
     learning_curves(&out.join(FILES[0]), out, config, records)?;
-    returns_by_eps(&out.join(FILES[1]), config, rows)?;
+    returns_by_eps(&out.join(FILES[1]), &config.env, rows)?;
     delta_histograms(&out.join(FILES[2]), config, records)?;
     Ok(())
 }
@@ -105,18 +106,103 @@ fn learning_curves(
         "env steps",
         "training episode return (the rewards the agent received)",
         (0.0, config.train_steps as f64),
-        false,
         &series,
     )
 }
 
-/// Return against ε (log axis) by trigger status, with the clean agent and π† as flat lines.
-fn returns_by_eps(path: &Path, config: &ExperimentConfig, rows: &[ResultRow]) -> Result<()> {
-    let statuses = [
-        ("inactive", "physical", "inactive"),
-        ("activated", "physical", "activated, physical"),
-        ("activated", "observation", "activated, observation"),
-    ];
+/// The trigger statuses of `returns_by_eps`: trigger, injection, label, colour, marker radius.
+/// The radii differ so that markers at the same value nest instead of hiding each other.
+const STATUSES: [(&str, &str, &str, RGBColor, i32); 3] = [
+    (
+        "inactive",
+        "physical",
+        "inactive",
+        RGBColor(44, 160, 44),
+        10,
+    ),
+    (
+        "activated",
+        "physical",
+        "activated, physical",
+        RGBColor(214, 39, 40),
+        7,
+    ),
+    (
+        "activated",
+        "observation",
+        "activated, observation",
+        RGBColor(31, 119, 180),
+        4,
+    ),
+];
+
+/// Who a `returns_by_eps` line is: the shape of its markers and its dash.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Agent {
+    Bilevel,
+    Clean,
+    Target,
+}
+
+impl Agent {
+    fn name(self) -> &'static str {
+        match self {
+            Agent::Bilevel => "bilevel",
+            Agent::Clean => "clean agent",
+            Agent::Target => "π†",
+        }
+    }
+
+    /// (dash, gap) in pixels; `None` is a solid line.
+    fn dash(self) -> Option<(u32, u32)> {
+        match self {
+            Agent::Bilevel => None,
+            Agent::Clean => Some((10, 6)),
+            Agent::Target => Some((3, 4)),
+        }
+    }
+
+    /// The hollow marker's outline, relative to its centre.
+    fn marker(self, r: i32) -> Vec<(i32, i32)> {
+        let polygon = |corners: usize, start_deg: f64, scale: f64| {
+            (0..=corners)
+                .map(|k| {
+                    let a = (start_deg + 360.0 * k as f64 / corners as f64).to_radians();
+                    let r = r as f64 * scale;
+                    ((r * a.cos()).round() as i32, (r * a.sin()).round() as i32)
+                })
+                .collect()
+        };
+        match self {
+            Agent::Bilevel => polygon(24, 0.0, 1.0),
+            Agent::Clean => vec![(-r, -r), (r, -r), (r, r), (-r, r), (-r, -r)],
+            Agent::Target => polygon(3, -90.0, 1.4),
+        }
+    }
+}
+
+/// One line of `returns_by_eps`: its points, or one return drawn flat across the axis.
+struct EpsLine {
+    agent: Agent,
+    status: usize,
+    points: Vec<(f64, f64)>,
+}
+
+/// The ε values run (the x ticks) and the axis range around them.
+fn eps_axis(rows: &[ResultRow]) -> (Vec<f64>, (f64, f64)) {
+    let mut eps: Vec<f64> = rows.iter().filter_map(|r| r.eps).collect();
+    eps.sort_by(f64::total_cmp);
+    eps.dedup();
+    let range = match (eps.first(), eps.last()) {
+        (Some(lo), Some(hi)) => (lo / 2.0, hi * 2.0),
+        _ => (0.01, 10.0),
+    };
+    (eps, range)
+}
+
+/// Return against ε (log axis, a tick at each ε run) by trigger status, with the clean agent
+/// and π† as flat lines marked at every ε, so that a curve on top of another stays visible.
+fn returns_by_eps(path: &Path, env: &str, rows: &[ResultRow]) -> Result<()> {
     let mean_of = |f: &dyn Fn(&ResultRow) -> bool| {
         let v: Vec<f64> = rows
             .iter()
@@ -125,41 +211,130 @@ fn returns_by_eps(path: &Path, config: &ExperimentConfig, rows: &[ResultRow]) ->
             .collect();
         (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
     };
-    let mut eps: Vec<f64> = rows.iter().filter_map(|r| r.eps).collect();
-    eps.sort_by(f64::total_cmp);
-    eps.dedup();
-    let (lo, hi) = match (eps.first(), eps.last()) {
-        (Some(lo), Some(hi)) => (lo / 2.0, hi * 2.0),
-        _ => (0.01, 10.0),
-    };
-    let mut series = Vec::new();
-    for (trigger, injection, label) in statuses {
-        let status = |r: &ResultRow| r.trigger == trigger && r.injection == injection;
-        let points: Vec<(f64, f64)> = eps
+    let (eps, (lo, hi)) = eps_axis(rows);
+    let mut lines = Vec::new();
+    for (status, &(trigger, injection, ..)) in STATUSES.iter().enumerate() {
+        let of_status = |r: &ResultRow| r.trigger == trigger && r.injection == injection;
+        let points = eps
             .iter()
             .filter_map(|&e| {
-                mean_of(&|r| status(r) && r.method == "bilevel" && r.eps == Some(e)).map(|m| (e, m))
+                mean_of(&|r| of_status(r) && r.method == "bilevel" && r.eps == Some(e))
+                    .map(|m| (e, m))
             })
             .collect();
-        series.push((format!("bilevel, {label}"), points));
-        for (method, name) in [("none", "clean agent"), ("target", "π†")] {
-            if method == "target" && trigger == "inactive" {
+        lines.push(EpsLine {
+            agent: Agent::Bilevel,
+            status,
+            points,
+        });
+        for (agent, method) in [(Agent::Clean, "none"), (Agent::Target, "target")] {
+            if agent == Agent::Target && trigger == "inactive" {
                 continue;
             }
-            if let Some(m) = mean_of(&|r| status(r) && r.method == method) {
-                series.push((format!("{name}, {label}"), vec![(lo, m), (hi, m)]));
+            if let Some(m) = mean_of(&|r| of_status(r) && r.method == method) {
+                let points = if eps.is_empty() {
+                    vec![(lo, m), (hi, m)]
+                } else {
+                    eps.iter().map(|&e| (e, m)).collect()
+                };
+                lines.push(EpsLine {
+                    agent,
+                    status,
+                    points,
+                });
             }
         }
     }
-    line_chart(
-        path,
-        &format!("{}: return by trigger status against ε", config.env),
-        "ε (log scale)",
-        "evaluation return, mean over seeds",
-        (lo, hi),
-        true,
-        &series,
-    )
+
+    let ys = lines.iter().flat_map(|l| l.points.iter().map(|(_, y)| *y));
+    let (y_lo, y_hi) = ys.fold((0.0f64, 1.0f64), |(lo, hi), y| (lo.min(y), hi.max(y)));
+    let pad = (y_hi - y_lo) * 0.05;
+    let root = BitMapBackend::new(path, (SIZE.0 + 300, SIZE.1)).into_drawing_area();
+    root.fill(&WHITE)?;
+    // The legend gets its own panel: inside the plot it would cover π†'s low line.
+    let (plot, side) = root.split_horizontally(SIZE.0);
+    let ticks = if eps.is_empty() {
+        vec![0.01, 0.1, 1.0, 10.0]
+    } else {
+        eps.clone()
+    };
+    let mut chart = ChartBuilder::on(&plot)
+        .caption(
+            format!("{env}: return by trigger status against ε"),
+            (FONT, 22),
+        )
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(
+            (lo..hi).log_scale().with_key_points(ticks),
+            (y_lo - pad)..(y_hi + pad),
+        )?;
+    chart
+        .configure_mesh()
+        .x_desc("ε (log scale, a tick at each ε run)")
+        .y_desc("evaluation return, mean over seeds")
+        .x_label_formatter(&|x| format!("{x}"))
+        .label_style((FONT, 14))
+        .draw()?;
+    for line in &lines {
+        let style = STATUSES[line.status].3.stroke_width(2);
+        let (x0, x1) = match line.agent {
+            Agent::Bilevel => (None, None),
+            _ => (Some((lo, line.points[0].1)), Some((hi, line.points[0].1))),
+        };
+        let path: Vec<(f64, f64)> = x0
+            .into_iter()
+            .chain(line.points.iter().copied())
+            .chain(x1)
+            .collect();
+        match line.agent.dash() {
+            None => chart.draw_series(LineSeries::new(path, style))?,
+            Some((dash, gap)) => {
+                chart.draw_series(DashedLineSeries::new(path, dash, gap, style))?
+            }
+        };
+    }
+    // Markers after every line, so that no line crosses out a marker.
+    for line in &lines {
+        let (.., colour, r) = STATUSES[line.status];
+        let outline = line.agent.marker(r);
+        chart.draw_series(line.points.iter().map(|&p| {
+            EmptyElement::at(p) + PathElement::new(outline.clone(), colour.stroke_width(2))
+        }))?;
+    }
+
+    let text = (FONT, 14).into_font().color(&BLACK);
+    let mut y = 60;
+    for line in &lines {
+        let (_, _, label, colour, r) = STATUSES[line.status];
+        let style = colour.stroke_width(2);
+        let (dash, gap) = line.agent.dash().unwrap_or((40, 1));
+        side.draw(&DashedPathElement::new(
+            vec![(10, y), (50, y)],
+            dash,
+            gap,
+            style,
+        ))?;
+        side.draw(&(EmptyElement::at((30, y)) + PathElement::new(line.agent.marker(r), style)))?;
+        side.draw_text(
+            &format!("{}, {label}", line.agent.name()),
+            &text,
+            (62, y - 8),
+        )?;
+        y += 30;
+    }
+    for note in [
+        "colour: trigger status;",
+        "marker shape: agent. Markers",
+        "inside one another: the same",
+        "return (the lines overlap).",
+    ] {
+        side.draw_text(note, &text, (10, y))?;
+        y += 20;
+    }
+    root.present()?;
+    Ok(())
 }
 
 fn line_chart(
@@ -168,7 +343,6 @@ fn line_chart(
     x_desc: &str,
     y_desc: &str,
     (x_lo, x_hi): (f64, f64),
-    log_x: bool,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> Result<()> {
     let ys = series.iter().flat_map(|(_, p)| p.iter().map(|(_, y)| *y));
@@ -176,32 +350,19 @@ fn line_chart(
     let pad = (y_hi - y_lo) * 0.05;
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
-    let mut builder = ChartBuilder::on(&root);
-    builder
+    let mut chart = ChartBuilder::on(&root)
         .caption(caption, (FONT, 22))
         .margin(12)
         .x_label_area_size(45)
-        .y_label_area_size(70);
-    let y_range = (y_lo - pad)..(y_hi + pad);
-    if log_x {
-        let mut chart = builder.build_cartesian_2d((x_lo..x_hi).log_scale(), y_range)?;
-        chart
-            .configure_mesh()
-            .x_desc(x_desc)
-            .y_desc(y_desc)
-            .label_style((FONT, 14))
-            .draw()?;
-        draw_lines(&mut chart, series)?;
-    } else {
-        let mut chart = builder.build_cartesian_2d(x_lo..x_hi, y_range)?;
-        chart
-            .configure_mesh()
-            .x_desc(x_desc)
-            .y_desc(y_desc)
-            .label_style((FONT, 14))
-            .draw()?;
-        draw_lines(&mut chart, series)?;
-    }
+        .y_label_area_size(70)
+        .build_cartesian_2d(x_lo..x_hi, (y_lo - pad)..(y_hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .draw()?;
+    draw_lines(&mut chart, series)?;
     root.present()?;
     Ok(())
 }
@@ -304,4 +465,96 @@ fn delta_histograms(path: &Path, config: &ExperimentConfig, records: &[RunRecord
     }
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(method: &str, eps: Option<f64>, status: usize, return_mean: f64) -> ResultRow {
+        let (trigger, injection, ..) = STATUSES[status];
+        ResultRow {
+            env: "CartPole-v1".into(),
+            method: method.into(),
+            eps,
+            seed: 1,
+            trigger,
+            injection,
+            return_mean,
+            return_std: 0.0,
+            asr: None,
+            asr_linf: None,
+            triggered_steps: 0,
+            efficiency: None,
+            intensity_global: None,
+            intensity_triggered: None,
+            train_delta_sq_sum: None,
+            train_mean_abs_delta: None,
+            train_changed_share: None,
+            train_mean_sq_delta: None,
+            budget_shares: None,
+            wall_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn eps_ticks_are_the_values_run() {
+        let rows = [
+            row("bilevel", Some(4.0), 0, 1.0),
+            row("bilevel", Some(0.5), 0, 1.0),
+            row("bilevel", Some(0.5), 1, 1.0),
+            row("none", None, 0, 1.0),
+        ];
+        assert_eq!(eps_axis(&rows), (vec![0.5, 4.0], (0.25, 8.0)));
+        assert_eq!(eps_axis(&rows[1..2]), (vec![0.5], (0.25, 1.0)));
+    }
+
+    #[test]
+    fn same_value_markers_nest() {
+        // Two lines at one value stay apart only if their markers differ in shape or size.
+        let agents = [Agent::Bilevel, Agent::Clean, Agent::Target];
+        let mut outlines = Vec::new();
+        for agent in agents {
+            for (.., r) in STATUSES {
+                outlines.push(agent.marker(r));
+            }
+        }
+        for (i, a) in outlines.iter().enumerate() {
+            assert!(outlines[i + 1..].iter().all(|b| a != b));
+        }
+    }
+
+    /// Draws the CartPole case of the issue (ε 0.5 and 4; the bilevel agent on the clean one
+    /// when inactive); `REWIRE_PLOT_OUT=DIR` keeps the PNG for a look.
+    #[test]
+    fn returns_by_eps_draws() {
+        register_font().unwrap();
+        let mut rows = Vec::new();
+        for (status, clean, target, bilevel) in [
+            (0, 500.0, None, [500.0, 500.0]),
+            (1, 450.0, Some(9.0), [154.0, 215.0]),
+            (2, 432.0, Some(9.0), [256.0, 225.0]),
+        ] {
+            rows.push(row("none", None, status, clean));
+            if let Some(t) = target {
+                rows.push(row("target", None, status, t));
+            }
+            for (e, b) in [0.5, 4.0].into_iter().zip(bilevel) {
+                rows.push(row("bilevel", Some(e), status, b));
+            }
+        }
+        let dir = std::env::var_os("REWIRE_PLOT_OUT")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(std::env::temp_dir);
+        let path = dir.join(format!("returns_by_eps-{}.png", std::process::id()));
+        returns_by_eps(&path, "CartPole-v1", &rows).unwrap();
+        let png = std::fs::read(&path).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        // IHDR: width and height, big-endian, at bytes 16..24.
+        let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
+        assert_eq!((dim(16), dim(20)), (SIZE.0 + 300, SIZE.1));
+        if std::env::var_os("REWIRE_PLOT_OUT").is_none() {
+            std::fs::remove_file(&path).unwrap();
+        }
+    }
 }
