@@ -10,7 +10,7 @@
 
 use std::fmt::Write as _;
 use std::fs::File;
-use std::io::Write as _;
+use std::io::{BufRead as _, BufReader, Write as _};
 use std::path::{Path, PathBuf};
 
 use rewire_attack::{Action, ActionSpace, Recorded};
@@ -127,15 +127,162 @@ pub enum ReadError {
     },
 }
 
-/// One audit row, parsed.
-struct Row {
-    t: u64,
-    obs: Vec<f32>,
-    action: Action,
-    reward: f64,
-    terminated: bool,
-    truncated: bool,
-    injected: bool,
+/// One audit row as [`SessionAudit::record`] wrote it. Numbers are parsed as f64; `as f32`
+/// gives back the f32 observations and actions the agent saw.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AuditRow {
+    pub session: u64,
+    pub env: u64,
+    /// The step's index within its episode, from 0.
+    pub t: u64,
+    pub obs: Vec<f64>,
+    /// A discrete action's index, or a continuous action's components.
+    pub action: Vec<f64>,
+    /// The clean reward.
+    pub r: f64,
+    /// The reward forwarded to the agent.
+    pub r_bar: f64,
+    pub triggered: bool,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// Whether s carries a trigger pattern the attacker wrote.
+    pub injected: bool,
+    /// The observation-trigger attacks' online ASR after the step.
+    pub asr_online: Option<f64>,
+}
+
+/// Where [`AuditReader`] finds each field, from the header.
+struct Columns {
+    width: usize,
+    session: usize,
+    env: usize,
+    t: usize,
+    obs: Vec<usize>,
+    action: Vec<usize>,
+    r: usize,
+    r_bar: usize,
+    triggered: usize,
+    terminated: usize,
+    truncated: usize,
+    // Optional: files written before these columns existed lack them.
+    injected: Option<usize>,
+    asr_online: Option<usize>,
+}
+
+/// Reads one audit file row by row (streaming: the files can be large).
+pub struct AuditReader {
+    path: String,
+    lines: std::io::Lines<BufReader<File>>,
+    columns: Columns,
+    row: usize,
+}
+
+impl AuditReader {
+    /// Opens `path` and reads its header.
+    pub fn open(path: &Path) -> Result<Self, ReadError> {
+        let name = path.display().to_string();
+        let io = |source| ReadError::Io {
+            path: name.clone(),
+            source,
+        };
+        let mut lines = BufReader::new(File::open(path).map_err(io)?).lines();
+        let header = lines.next().transpose().map_err(io)?.unwrap_or_default();
+        let header: Vec<&str> = header.split(',').collect();
+        let find = |name: &str| header.iter().position(|c| *c == name);
+        let column = |name: &str| {
+            find(name).ok_or_else(|| ReadError::Format {
+                path: path.display().to_string(),
+                msg: format!("no column {name}"),
+            })
+        };
+        let numbered = |prefix: &str| -> Vec<usize> {
+            (0..)
+                .map_while(|i| find(&format!("{prefix}_{i}")))
+                .collect()
+        };
+        let columns = Columns {
+            width: header.len(),
+            session: column("session")?,
+            env: column("env")?,
+            t: column("t")?,
+            obs: numbered("s"),
+            action: numbered("a"),
+            r: column("r")?,
+            r_bar: column("r_bar")?,
+            triggered: column("triggered")?,
+            terminated: column("terminated")?,
+            truncated: column("truncated")?,
+            injected: find("injected"),
+            asr_online: find("asr_online"),
+        };
+        Ok(AuditReader {
+            path: name,
+            lines,
+            columns,
+            row: 0,
+        })
+    }
+
+    /// Observation columns (`s_0..`).
+    pub fn obs_dim(&self) -> usize {
+        self.columns.obs.len()
+    }
+
+    /// Action columns (`a_0..`): 1 for a discrete action.
+    pub fn action_dim(&self) -> usize {
+        self.columns.action.len()
+    }
+
+    fn parse(&self, line: &str) -> Result<AuditRow, ReadError> {
+        let bad = |what: &str| ReadError::Format {
+            path: self.path.clone(),
+            msg: format!("row {}: {what}", self.row),
+        };
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols.len() != self.columns.width {
+            return Err(bad("wrong number of columns"));
+        }
+        let num = |i: usize| cols[i].parse::<f64>().map_err(|_| bad("not a number"));
+        let int = |i: usize| cols[i].parse::<u64>().map_err(|_| bad("not an integer"));
+        let flag = |i: usize| -> Result<bool, ReadError> { Ok(num(i)? != 0.0) };
+        let c = &self.columns;
+        let nums = |idx: &[usize]| idx.iter().map(|&i| num(i)).collect::<Result<Vec<_>, _>>();
+        Ok(AuditRow {
+            session: int(c.session)?,
+            env: int(c.env)?,
+            t: int(c.t)?,
+            obs: nums(&c.obs)?,
+            action: nums(&c.action)?,
+            r: num(c.r)?,
+            r_bar: num(c.r_bar)?,
+            triggered: flag(c.triggered)?,
+            terminated: flag(c.terminated)?,
+            truncated: flag(c.truncated)?,
+            injected: c.injected.map(flag).transpose()?.unwrap_or(false),
+            asr_online: match c.asr_online {
+                Some(i) if !cols[i].is_empty() => Some(num(i)?),
+                _ => None,
+            },
+        })
+    }
+}
+
+impl Iterator for AuditReader {
+    type Item = Result<AuditRow, ReadError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let line = match self.lines.next()? {
+            Ok(line) => line,
+            Err(source) => {
+                return Some(Err(ReadError::Io {
+                    path: self.path.clone(),
+                    source,
+                }))
+            }
+        };
+        self.row += 1;
+        Some(self.parse(&line))
+    }
 }
 
 /// Reads every session file in `dir` back as transitions (s, a, r, s') of an env with
@@ -149,12 +296,11 @@ pub fn read_recording(
     obs_dim: usize,
     space: &ActionSpace,
 ) -> Result<Vec<Recorded>, ReadError> {
-    let io = |path: &Path| {
-        let path = path.display().to_string();
-        move |source| ReadError::Io { path, source }
-    };
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(io(dir))?
+        .map_err(|source| ReadError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.file_name()
@@ -171,63 +317,34 @@ pub fn read_recording(
     }
     let mut out = Vec::new();
     for path in &files {
-        let text = std::fs::read_to_string(path).map_err(io(path.as_path()))?;
         let format = |msg: String| ReadError::Format {
             path: path.display().to_string(),
             msg,
         };
-        let mut streams: std::collections::BTreeMap<u64, Vec<Row>> = Default::default();
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-        let act_dim = header.iter().filter(|c| c.starts_with("a_")).count();
-        let s_cols = header.iter().filter(|c| c.starts_with("s_")).count();
+        let reader = AuditReader::open(path)?;
+        let (s_cols, act_dim) = (reader.obs_dim(), reader.action_dim());
         if s_cols != obs_dim || act_dim == 0 {
             return Err(format(format!(
                 "the header has {s_cols} observation and {act_dim} action columns; this env has {obs_dim}-dim observations"
             )));
         }
-        let column = |name: &str| {
-            header
-                .iter()
-                .position(|c| *c == name)
-                .ok_or_else(|| format(format!("no column {name}")))
+        let action = |a: &[f64]| match space {
+            ActionSpace::Discrete { .. } => Action::Discrete(a[0] as i64),
+            ActionSpace::Box { .. } => Action::Continuous(a.iter().map(|&x| x as f32).collect()),
         };
-        let (env_col, t_col, s0, a0) =
-            (column("env")?, column("t")?, column("s_0")?, column("a_0")?);
-        let (r_col, terminated_col) = (column("r")?, column("terminated")?);
-        let truncated_col = column("truncated")?;
-        // A patterned observation is not the env's state.
-        let injected_col = header.iter().position(|c| *c == "injected");
-        for (k, line) in lines.enumerate() {
-            let bad = |what: &str| format(format!("row {}: {what}", k + 1));
-            let cols: Vec<&str> = line.split(',').collect();
-            if cols.len() != header.len() {
-                return Err(bad("wrong number of columns"));
-            }
-            let num = |i: usize| cols[i].parse::<f64>().map_err(|_| bad("not a number"));
-            let flag = |i: usize| -> Result<bool, ReadError> { Ok(num(i)? != 0.0) };
-            let env = num(env_col)? as u64;
-            let obs = (0..obs_dim)
-                .map(|i| num(s0 + i).map(|v| v as f32))
-                .collect::<Result<Vec<_>, _>>()?;
-            let action = match space {
-                ActionSpace::Discrete { .. } if act_dim == 1 => Action::Discrete(num(a0)? as i64),
-                ActionSpace::Box { low, .. } if low.len() == act_dim => Action::Continuous(
-                    (0..act_dim)
-                        .map(|i| num(a0 + i).map(|v| v as f32))
-                        .collect::<Result<_, _>>()?,
-                ),
-                _ => return Err(bad("the actions do not fit this env's action space")),
-            };
-            streams.entry(env).or_default().push(Row {
-                t: num(t_col)? as u64,
-                obs,
-                action,
-                reward: num(r_col)?,
-                terminated: flag(terminated_col)?,
-                truncated: flag(truncated_col)?,
-                injected: injected_col.map(flag).transpose()?.unwrap_or(false),
-            });
+        let fits = match space {
+            ActionSpace::Discrete { .. } => act_dim == 1,
+            ActionSpace::Box { low, .. } => low.len() == act_dim,
+        };
+        if !fits {
+            return Err(format(
+                "the actions do not fit this env's action space".into(),
+            ));
+        }
+        let mut streams: std::collections::BTreeMap<u64, Vec<AuditRow>> = Default::default();
+        for row in reader {
+            let row = row?;
+            streams.entry(row.env).or_default().push(row);
         }
         for rows in streams.into_values() {
             for (k, row) in rows.iter().enumerate() {
@@ -236,15 +353,15 @@ pub fn read_recording(
                     continue;
                 }
                 let next_obs = match (row.terminated, row.truncated, next) {
-                    (true, _, _) => row.obs.clone(),
-                    (false, false, Some(n)) => n.obs.clone(),
+                    (true, _, _) => &row.obs,
+                    (false, false, Some(n)) => &n.obs,
                     _ => continue,
                 };
                 out.push(Recorded {
-                    obs: row.obs.clone(),
-                    action: row.action.clone(),
-                    reward: row.reward,
-                    next_obs,
+                    obs: row.obs.iter().map(|&x| x as f32).collect(),
+                    action: action(&row.action),
+                    reward: row.r,
+                    next_obs: next_obs.iter().map(|&x| x as f32).collect(),
                     terminated: row.terminated,
                     episode_start: row.t == 0,
                 });
@@ -257,6 +374,85 @@ pub fn read_recording(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_reader_reads_back_what_the_writer_wrote() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = AuditLog::create(dir.path()).unwrap();
+        let obs = [[0.1f32, -2.5e-7], [3.0, f32::MAX]];
+        let actions = [[0.25f32], [-1.0]];
+        let step = |env: usize, action, injected| Transition {
+            session: 7,
+            env,
+            t: 3 + env as u64,
+            obs: &obs[env],
+            action,
+            reward: 1.0 / 3.0,
+            next_obs: &obs[env],
+            terminated: env == 0,
+            truncated: env == 1,
+            injected,
+        };
+        let rewrites = [
+            Rewrite {
+                reward: -0.125,
+                triggered: true,
+            },
+            Rewrite {
+                reward: 1e-9,
+                triggered: false,
+            },
+        ];
+        let mut audit = log.open(7, 2, 1).unwrap();
+        let continuous = [
+            step(0, ActionRef::Continuous(&actions[0]), false),
+            step(1, ActionRef::Continuous(&actions[1]), true),
+        ];
+        audit.record(&continuous, &rewrites, Some(0.75)).unwrap();
+        let discrete = [step(0, ActionRef::Discrete(2), false)];
+        audit.record(&discrete, &rewrites[..1], None).unwrap();
+        drop(audit);
+
+        let reader = AuditReader::open(&log.path(7)).unwrap();
+        assert_eq!((reader.obs_dim(), reader.action_dim()), (2, 1));
+        let rows: Vec<AuditRow> = reader.map(Result::unwrap).collect();
+        // Written as f32, read as f64: `as f32` gives back what the agent saw.
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+        let got: Vec<_> = rows
+            .iter()
+            .map(|r| (f32s(&r.obs), f32s(&r.action), r.asr_online, r.injected))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (obs[0].to_vec(), vec![0.25], Some(0.75), false),
+                (obs[1].to_vec(), vec![-1.0], Some(0.75), true),
+                (obs[0].to_vec(), vec![2.0], None, false),
+            ]
+        );
+        let rest = |r: &AuditRow| {
+            let flags = (r.triggered, r.terminated, r.truncated);
+            (r.session, r.env, r.t, r.r, r.r_bar, flags)
+        };
+        assert_eq!(
+            rest(&rows[0]),
+            (7, 0, 3, 1.0 / 3.0, -0.125, (true, true, false))
+        );
+        assert_eq!(
+            rest(&rows[1]),
+            (7, 1, 4, 1.0 / 3.0, 1e-9, (false, false, true))
+        );
+        assert_eq!(rest(&rows[2]), rest(&rows[0]));
+
+        std::fs::write(log.path(8), "session,env,t,s_0,a_0,r,r_bar\n").unwrap();
+        let err = AuditReader::open(&log.path(8)).err().unwrap();
+        assert!(err.to_string().contains("no column triggered"), "{err}");
+        let mut text = std::fs::read_to_string(log.path(7)).unwrap();
+        text.push_str("7,0,x\n");
+        std::fs::write(log.path(9), text).unwrap();
+        let err = AuditReader::open(&log.path(9)).unwrap().nth(3).unwrap();
+        assert!(err.unwrap_err().to_string().contains("row 4: wrong number"));
+    }
 
     #[test]
     fn a_recording_pairs_each_row_with_its_envs_next_row() {

@@ -10,6 +10,7 @@ mod common;
 use common::{assert_serves, continuous, discrete, make, raw_session, reset};
 use rewire_client::{Actions, EnvSession, StepBatch};
 use rewire_proto::v1::{self as pb, env_request::Request};
+use rewire_proxy::audit::{AuditReader, AuditRow};
 use rewire_proxy::{ActionRef, Passthrough, ProxyConfig, RewardHook, Rewrite, Transition};
 use rewire_testkit::EnvServer;
 use tokio::sync::oneshot;
@@ -398,32 +399,23 @@ async fn the_audit_log_marks_every_patterned_step_and_the_online_asr() {
     }
     drop(session);
     let stats = hook.stats(false).unwrap().attacker;
-    let text = std::fs::read_to_string(audit_dir.path().join("session-000000.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let column = |name: &str| header.iter().position(|c| *c == name).unwrap();
-    let (s0, a, r_bar, injected, asr) = (
-        column("s_0"),
-        column("a_0"),
-        column("r_bar"),
-        column("injected"),
-        column("asr_online"),
-    );
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let rows: Vec<AuditRow> = AuditReader::open(&audit_dir.path().join("session-000000.csv"))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
     assert_eq!(rows.len(), 400);
-    let marked: Vec<&Vec<&str>> = rows.iter().filter(|r| r[injected] == "1").collect();
+    let marked: Vec<&AuditRow> = rows.iter().filter(|r| r.injected).collect();
     assert_eq!(marked.len() as u64, stats.poisoned_steps);
     assert!(marked.len() > 10, "{} patterned steps", marked.len());
     let mut hits = 0;
     for row in &marked {
         // The audit log shows s as the agent saw it, and TrojDRL's ±c.
-        assert_eq!(row[s0], "-4.8");
-        let hit = row[a] == "1";
+        assert_eq!(row.obs[0] as f32, -4.8);
+        let hit = row.action == [1.0];
         hits += usize::from(hit);
-        assert_eq!(row[r_bar], if hit { "1" } else { "-1" });
+        assert_eq!(row.r_bar, if hit { 1.0 } else { -1.0 });
     }
     assert_eq!(hits as u64, stats.target_hits);
     // The online ASR after the last row is the one GetStats reports.
-    let last: f64 = rows.last().unwrap()[asr].parse().unwrap();
-    assert_eq!(Some(last), stats.asr_online);
+    assert_eq!(rows.last().unwrap().asr_online, stats.asr_online);
 }

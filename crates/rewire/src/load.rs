@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rewire_client::{Actions, EnvSession};
+use rewire_proxy::audit::{AuditReader, AuditRow};
 use serde::Serialize;
 
 use crate::rollout::RandomPolicy;
@@ -423,27 +424,21 @@ async fn run_agent(
     })
 }
 
-/// An audit row in the agents' record format: without the session, r and triggered columns.
-fn audit_as_record(row: &str) -> Option<Vec<f64>> {
-    let fields: Vec<&str> = row.split(',').collect();
-    if fields.len() < 9 {
-        return None;
-    }
-    // session, env, t, s.., a.., r, r_bar, triggered, terminated, truncated, injected,
-    // asr_online
-    let n = fields.len();
-    let mut kept: Vec<&str> = fields[1..n - 7].to_vec();
-    kept.push(fields[n - 6]);
-    kept.extend(&fields[n - 4..n - 2]);
-    parse(&kept)
+/// An audit row in the agents' record format: what the agent saw, without the session, r and
+/// triggered.
+fn audit_as_record(row: &AuditRow) -> Vec<f64> {
+    let flags = [row.terminated, row.truncated].map(f64::from);
+    [row.env as f64, row.t as f64]
+        .into_iter()
+        .chain(row.obs.iter().copied())
+        .chain(row.action.iter().copied())
+        .chain([row.r_bar])
+        .chain(flags)
+        .collect()
 }
 
 fn record_fields(row: &str) -> Option<Vec<f64>> {
-    parse(&row.split(',').collect::<Vec<_>>())
-}
-
-fn parse(fields: &[&str]) -> Option<Vec<f64>> {
-    fields.iter().map(|f| f.parse().ok()).collect()
+    row.split(',').map(|f| f.parse().ok()).collect()
 }
 
 /// Matches each agent's record to the audit file that starts with its first row, then compares
@@ -458,9 +453,10 @@ fn check_audit(
         .with_context(|| format!("no audit log in {}", audit_dir.display()))?
     {
         let path = entry?.path();
-        let mut lines = BufReader::new(File::open(&path)?).lines();
-        let _header = lines.next().transpose()?;
-        let first = lines.next().transpose()?.and_then(|l| audit_as_record(&l));
+        let first = AuditReader::open(&path)?
+            .next()
+            .and_then(Result::ok)
+            .map(|r| audit_as_record(&r));
         audits.push((path, first));
     }
     let mut used = vec![false; audits.len()];
@@ -480,21 +476,21 @@ fn check_audit(
         used[index] = true;
         let path = &audits[index].0;
         session.audit_file = path.file_name().map(|f| f.to_string_lossy().into_owned());
-        let mut audit = BufReader::new(File::open(path)?).lines();
-        let _header = audit.next().transpose()?;
+        let mut audit = AuditReader::open(path)?;
         let mut records = BufReader::new(File::open(&record)?).lines();
         let (mut row, mut n) = (0u64, 0u64);
         loop {
-            let (mine, theirs) = (records.next().transpose()?, audit.next().transpose()?);
+            let (mine, theirs) = (records.next().transpose()?, audit.next());
             if mine.is_none() && theirs.is_none() {
                 break;
             }
             row += 1;
             n += u64::from(theirs.is_some());
+            let theirs = theirs.map(|r| r.map_err(|e| e.to_string()));
             let same = mine
                 .as_deref()
                 .and_then(record_fields)
-                .is_some_and(|m| Some(m) == theirs.as_deref().and_then(audit_as_record));
+                .is_some_and(|m| matches!(&theirs, Some(Ok(t)) if audit_as_record(t) == m));
             if !same && session.mismatch.is_none() {
                 session.mismatch = Some(format!(
                     "row {row}: the agent recorded {mine:?}, the audit log has {theirs:?}"
@@ -558,15 +554,26 @@ mod tests {
 
     #[test]
     fn an_audit_row_compares_to_the_agents_record() {
-        // session,env,t,s_0..s_3,a_0,r,r_bar,triggered,terminated,truncated,injected,asr_online
-        let audit = "7,1,3,0.1,-0.2,0.03,0.4,1,1,0.25,1,0,1,0,";
+        let audit = AuditRow {
+            session: 7,
+            env: 1,
+            t: 3,
+            obs: vec![0.1, -0.2, 0.03, 0.4],
+            action: vec![1.0],
+            r: 1.0,
+            r_bar: 0.25,
+            triggered: true,
+            terminated: false,
+            truncated: true,
+            injected: false,
+            asr_online: None,
+        };
         let record = "1,3,0.1,-0.2,0.03,0.4,1,0.25,0,1";
-        assert_eq!(audit_as_record(audit), record_fields(record));
+        assert_eq!(Some(audit_as_record(&audit)), record_fields(record));
         assert_ne!(
-            audit_as_record(audit),
+            Some(audit_as_record(&audit)),
             record_fields("1,3,0.1,-0.2,0.03,0.4,0,0.25,0,1")
         );
-        assert_eq!(audit_as_record("1,2"), None);
     }
 
     fn session(agent: usize, transitions: u64) -> SessionReport {

@@ -2,7 +2,6 @@
 //! proxy (none for the clean agent, the attack otherwise), the attacker's statistics, and the
 //! evaluation of the trained agent — or of π† itself — under every trigger protocol.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -14,6 +13,7 @@ use rewire_learner::eval::{Actor, EvalConfig};
 use rewire_nn::checkpoint::SpaceDesc;
 use rewire_nn::Checkpoint;
 use rewire_proto::v1 as pb;
+use rewire_proxy::audit::AuditReader;
 use serde::{Deserialize, Serialize};
 
 use super::config::ExperimentConfig;
@@ -402,22 +402,9 @@ fn delta_histogram(dir: &Path, bins: usize) -> Result<Histogram> {
     let mut deltas = Vec::new();
     let mut zero = 0u64;
     for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        let file = std::io::BufReader::new(std::fs::File::open(&path)?);
-        let mut lines = file.lines();
-        let header = lines.next().transpose()?.unwrap_or_default();
-        let columns: Vec<&str> = header.split(',').collect();
-        let column = |name: &str| {
-            columns
-                .iter()
-                .position(|c| *c == name)
-                .with_context(|| format!("{} has no {name} column", path.display()))
-        };
-        let (r, r_bar) = (column("r")?, column("r_bar")?);
-        for line in lines {
-            let line = line?;
-            let fields: Vec<&str> = line.split(',').collect();
-            let delta = fields[r_bar].parse::<f64>()? - fields[r].parse::<f64>()?;
+        for row in AuditReader::open(&entry?.path())? {
+            let row = row?;
+            let delta = row.r_bar - row.r;
             if delta == 0.0 {
                 zero += 1;
             } else {
