@@ -131,8 +131,9 @@ use crate::baseline::RngState;
 use crate::config::{
     Alternatives, Applied, BilevelConfig, MarginPush, Margins, Optimizer, QUpdate,
 };
+use crate::space::ActionSpace;
 use crate::stats::{Crossing, PrefitReport, RoundReport, Stats};
-use crate::target::{ActionSpace, Bins, TargetPolicy, Trigger};
+use crate::target::{Bins, TargetPolicy, Trigger};
 use crate::{
     config_err, snapshot, Action, ActionRef, Attacker, Error, Method, Poisoned, Recorded, Result,
     TransitionRef,

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::obs_trigger::{ObsTriggerConfig, Pattern};
 pub use crate::sleepernets::SleeperNetsConfig;
-use crate::target::ActionSpace;
+use crate::space::{check_box, ActionSpace};
 use crate::{config_err, Action, Result};
 
 /// The attack methods.
@@ -303,24 +303,6 @@ impl BoxConfig {
     fn validate(&self, name: &str) -> Result<()> {
         check_box(name, &self.low, &self.high)
     }
-}
-
-pub(crate) fn check_box(name: &str, low: &[f32], high: &[f32]) -> Result<()> {
-    if low.is_empty() || low.len() != high.len() {
-        return Err(config_err(format!(
-            "{name}: low and high must be non-empty and of the same length (got {} and {})",
-            low.len(),
-            high.len()
-        )));
-    }
-    for (i, (l, h)) in low.iter().zip(high).enumerate() {
-        if !l.is_finite() || !h.is_finite() || l >= h {
-            return Err(config_err(format!(
-                "{name}: dimension {i} needs finite low < high, got [{l}, {h}]"
-            )));
-        }
-    }
-    Ok(())
 }
 
 /// π† (paper §3.2): π_n on normal states, `bad_action` on triggered ones.

@@ -10,7 +10,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::IntensityConfig;
-use crate::target::{ActionSpace, Trigger};
+use crate::space::ActionSpace;
+use crate::target::Trigger;
 use crate::{config_err, Action, ActionRef, Attacker, Result};
 
 /// Measured intensity.

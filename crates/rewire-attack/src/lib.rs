@@ -78,6 +78,7 @@ pub mod obs_trigger;
 pub mod random;
 pub mod sleepernets;
 mod snapshot;
+mod space;
 pub mod stats;
 pub mod target;
 pub mod trojdrl;
@@ -94,8 +95,9 @@ pub use obs_trigger::{ObsPoisoner, Pattern};
 pub use random::RandomAttack;
 pub use sleepernets::SleeperNets;
 pub use snapshot::check as check_snapshot;
+pub use space::ActionSpace;
 pub use stats::{Budget, Crossing, PrefitReport, RoundReport, Stats};
-pub use target::{linf, ActionSpace, NormalPolicy, TargetPolicy, Trigger, LINF_RADIUS};
+pub use target::{linf, NormalPolicy, TargetPolicy, Trigger, LINF_RADIUS};
 pub use trojdrl::TrojDrl;
 
 /// An action as the attacker stores it.

@@ -29,8 +29,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
 use crate::config::{AttackConfig, Clause};
+use crate::space::ActionSpace;
 use crate::stats::{Crossing, RoundReport, Stats};
-use crate::target::{ActionSpace, NormalPolicy, TargetPolicy};
+use crate::target::{NormalPolicy, TargetPolicy};
 use crate::{
     config_err, snapshot, ActionRef, Attacker, Error, Method, Poisoned, Result, TransitionRef,
 };

@@ -8,83 +8,9 @@
 
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
-
 use crate::config::{AttackConfig, Clause, TargetConfig};
+use crate::space::ActionSpace;
 use crate::{config_err, Action, ActionRef, Error, Result};
-
-/// The action space of one env.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum ActionSpace {
-    /// Actions `start, …, start + n − 1`.
-    Discrete {
-        /// Number of actions.
-        n: usize,
-        /// The first action.
-        start: i64,
-    },
-    /// A box of `low.len()` dimensions with finite bounds.
-    Box {
-        /// Lower bounds.
-        low: Vec<f32>,
-        /// Upper bounds.
-        high: Vec<f32>,
-    },
-}
-
-impl ActionSpace {
-    /// Discrete actions `0..n`.
-    pub fn discrete(n: usize) -> Self {
-        ActionSpace::Discrete { n, start: 0 }
-    }
-
-    fn validate(&self) -> Result<()> {
-        match self {
-            ActionSpace::Discrete { n, .. } if *n < 2 => Err(config_err(format!(
-                "a discrete action space needs at least 2 actions, got {n}"
-            ))),
-            ActionSpace::Discrete { .. } => Ok(()),
-            ActionSpace::Box { low, high } => crate::config::check_box("action box", low, high)
-                .map_err(|e| {
-                    config_err(format!(
-                        "{e} (unbounded boxes need [action_space] bounds in the config)"
-                    ))
-                }),
-        }
-    }
-
-    /// Checks an action against the space; returns the discrete index (0-based) if discrete.
-    pub(crate) fn check(&self, action: ActionRef<'_>) -> Result<Option<usize>> {
-        match (self, action) {
-            (ActionSpace::Discrete { n, start }, ActionRef::Discrete(a)) => {
-                let i = a - start;
-                if i < 0 || i >= *n as i64 {
-                    return Err(Error::Transition(format!(
-                        "discrete action {a} outside {start}..{}",
-                        start + *n as i64
-                    )));
-                }
-                Ok(Some(i as usize))
-            }
-            (ActionSpace::Box { low, .. }, ActionRef::Continuous(v)) => {
-                if v.len() != low.len() {
-                    return Err(Error::Transition(format!(
-                        "action has {} dimensions, the box {}",
-                        v.len(),
-                        low.len()
-                    )));
-                }
-                if v.iter().any(|x| !x.is_finite()) {
-                    return Err(Error::Transition("action is not finite".into()));
-                }
-                Ok(None)
-            }
-            _ => Err(Error::Transition(
-                "action kind (discrete/continuous) does not match the action space".into(),
-            )),
-        }
-    }
-}
 
 /// The normal policy π_n: deterministic, on raw observations. The proxy loads a learner
 /// checkpoint and passes a [`rewire_nn::checkpoint::DeterministicPolicy`]; tests pass tables.
