@@ -26,6 +26,7 @@ pub mod rollout;
 pub mod run;
 pub mod service;
 pub mod toy;
+mod vec_env;
 
 use rewire_client::Space;
 use rewire_nn::checkpoint::SpaceDesc;

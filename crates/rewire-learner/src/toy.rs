@@ -11,7 +11,7 @@
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use rewire_client::{Actions, EnvSpec, Space, StateOverride, StepBatch};
 
-use crate::env::VecEnv;
+use crate::vec_env::VecEnv;
 
 /// One env copy of a toy.
 trait ToyEnv: Send {
