@@ -6,8 +6,8 @@
 //! - [`dense`]: hand-written forward and backward passes of an [`Mlp`] for training loops.
 //! - [`init`]: orthogonal initialisation (candle has none), applied to a [`candle_nn::VarMap`].
 //! - [`grad`]: global gradient-norm clipping over a [`candle_core::backprop::GradStore`].
-//! - [`policy`]: the discrete (categorical / greedy-Q) and continuous (Gaussian with
-//!   state-independent log-std) policies.
+//! - [`policy`]: the discrete (greedy-Q) and continuous (Gaussian with state-independent
+//!   log-std) policies.
 //! - [`normalizer`]: running mean/variance observation normaliser with clipping.
 //! - [`checkpoint`]: safetensors weights plus a JSON sidecar.
 //!
@@ -28,7 +28,7 @@ pub mod policy;
 pub use checkpoint::{Checkpoint, Sidecar};
 pub use mlp::{Activation, Mlp};
 pub use normalizer::RunningNormalizer;
-pub use policy::{CategoricalPolicy, GaussianPolicy, QPolicy};
+pub use policy::{GaussianPolicy, QPolicy};
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

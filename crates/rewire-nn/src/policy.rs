@@ -1,5 +1,5 @@
-//! Policies: discrete ([`QPolicy`] greedy over Q-values, [`CategoricalPolicy`] over logits) and
-//! continuous ([`GaussianPolicy`]: diagonal Gaussian with a state-independent log-std).
+//! Policies: discrete ([`QPolicy`] greedy over Q-values, DQN's) and continuous
+//! ([`GaussianPolicy`]: diagonal Gaussian with a state-independent log-std, PPO's).
 //!
 //! Each wraps an [`Mlp`] built under the caller's [`VarBuilder`] prefix, so the parameter names
 //! (checkpoint keys) are `{prefix}.fc{i}.*`, `{prefix}.out.*` and, for the Gaussian,
@@ -73,89 +73,6 @@ impl PlainQPolicy {
     pub fn greedy(&self, obs: &[f32]) -> Vec<usize> {
         let q = self.net.forward(obs);
         q.chunks(self.net.out_dim()).map(argmax).collect()
-    }
-}
-
-/// A categorical policy over `n` actions parameterised by logits.
-#[derive(Debug, Clone)]
-pub struct CategoricalPolicy {
-    /// The logits network, `obs_dim → n_actions`.
-    pub net: Mlp,
-}
-
-impl CategoricalPolicy {
-    /// Creates (or loads) the logits network.
-    pub fn new(
-        obs_dim: usize,
-        hidden: &[usize],
-        n_actions: usize,
-        activation: Activation,
-        vb: VarBuilder,
-    ) -> candle_core::Result<Self> {
-        Ok(CategoricalPolicy {
-            net: Mlp::new(obs_dim, hidden, n_actions, activation, vb)?,
-        })
-    }
-
-    /// Log-probabilities `[batch]` of `actions` (u32 `[batch]`) in states `obs`.
-    pub fn log_prob(&self, obs: &Tensor, actions: &Tensor) -> candle_core::Result<Tensor> {
-        let logp = candle_nn::ops::log_softmax(&self.net.forward(obs)?, D::Minus1)?;
-        logp.gather(&actions.unsqueeze(1)?, 1)?.squeeze(1)
-    }
-
-    /// Entropy `[batch]` of the action distribution in states `obs`.
-    pub fn entropy(&self, obs: &Tensor) -> candle_core::Result<Tensor> {
-        let logp = candle_nn::ops::log_softmax(&self.net.forward(obs)?, D::Minus1)?;
-        (logp.exp()? * &logp)?.sum(D::Minus1)?.neg()
-    }
-
-    /// A frozen copy for acting.
-    pub fn snapshot(&self) -> candle_core::Result<PlainCategoricalPolicy> {
-        Ok(PlainCategoricalPolicy {
-            net: self.net.snapshot()?,
-        })
-    }
-}
-
-/// A frozen [`CategoricalPolicy`] on plain `Vec` math.
-#[derive(Debug, Clone)]
-pub struct PlainCategoricalPolicy {
-    /// The logits network.
-    pub net: PlainMlp,
-}
-
-impl PlainCategoricalPolicy {
-    /// Most probable action of each row of `obs`.
-    pub fn greedy(&self, obs: &[f32]) -> Vec<usize> {
-        self.net
-            .forward(obs)
-            .chunks(self.net.out_dim())
-            .map(argmax)
-            .collect()
-    }
-
-    /// A sampled action and its log-probability for each row of `obs`.
-    pub fn sample(&self, obs: &[f32], rng: &mut impl Rng) -> Vec<(usize, f32)> {
-        let n = self.net.out_dim();
-        self.net
-            .forward(obs)
-            .chunks(n)
-            .map(|logits| {
-                let max = logits.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-                let z: f32 = logits.iter().map(|l| (l - max).exp()).sum();
-                let u: f32 = rng.random::<f32>() * z;
-                let mut acc = 0.0;
-                let mut pick = n - 1;
-                for (i, l) in logits.iter().enumerate() {
-                    acc += (l - max).exp();
-                    if u < acc {
-                        pick = i;
-                        break;
-                    }
-                }
-                (pick, logits[pick] - max - z.ln())
-            })
-            .collect()
     }
 }
 
@@ -296,31 +213,7 @@ mod tests {
     }
 
     #[test]
-    fn categorical_log_prob_and_entropy() {
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-        let pi = CategoricalPolicy::new(2, &[8], 3, Activation::Relu, vb).unwrap();
-        let obs = Tensor::new(&[[0.5f32, -0.5]], &Device::Cpu).unwrap();
-        let logits = pi
-            .net
-            .forward(&obs)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let z: f32 = logits.iter().map(|l| l.exp()).sum();
-        let p: Vec<f32> = logits.iter().map(|l| l.exp() / z).collect();
-        let actions = Tensor::new(&[2u32], &Device::Cpu).unwrap();
-        let lp = pi
-            .log_prob(&obs, &actions)
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()[0];
-        assert!((lp - p[2].ln()).abs() < 1e-5);
-        let h = pi.entropy(&obs).unwrap().to_vec1::<f32>().unwrap()[0];
-        let want: f32 = -p.iter().map(|q| q * q.ln()).sum::<f32>();
-        assert!((h - want).abs() < 1e-5);
+    fn argmax_takes_the_first_on_ties() {
         assert_eq!(argmax(&[0.1, 0.7, 0.7, -1.0]), 1);
     }
 }
