@@ -31,7 +31,7 @@
 //!   forward and records the transition into the round buffer (bounded: `round_len`). For
 //!   `bilevel` this is one forward of Δθ on a plain-`Vec` snapshot of the network (no candle
 //!   tensors, no π_n evaluation); for the baselines, the trigger predicate and a comparison.
-//!   [`Attacker::observe_batch`] does a step's envs at once.
+//!   [`Attacker::observe_batch`] takes a step's envs in one call and observes them in turn.
 //! - **Per round**: when [`Poisoned::round_complete`] is set, call [`Attacker::update`] (for
 //!   `bilevel`: the gradient steps of eqs. 5–7 on the round's transitions, then a refresh of
 //!   the hot-path snapshot; a no-op for the baselines). If the caller never calls it, the
@@ -210,8 +210,8 @@ pub trait Attacker: Send {
     /// the round buffer for methods that learn).
     fn observe(&mut self, transition: &TransitionRef<'_>) -> Result<Poisoned>;
 
-    /// [`Attacker::observe`] for several transitions (e.g. one step of a vector env), in
-    /// order. Methods with networks evaluate them as one batch.
+    /// [`Attacker::observe`] on each of several transitions (e.g. one step of a vector env),
+    /// in order: one call per step, not a batched evaluation (no attacker overrides it).
     fn observe_batch(&mut self, batch: &[TransitionRef<'_>]) -> Result<Vec<Poisoned>> {
         batch.iter().map(|t| self.observe(t)).collect()
     }
