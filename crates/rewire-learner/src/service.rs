@@ -14,6 +14,7 @@ use rewire_proto::v1::{
     self as pb,
     learner_server::{Learner, LearnerServer},
 };
+use rewire_settings::startup;
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -310,6 +311,8 @@ pub async fn run_server(
 /// Binds `listen` and serves until SIGINT or SIGTERM.
 pub async fn serve(listen: &str) -> anyhow::Result<()> {
     let listener = TcpListener::bind(listen).await?;
-    tracing::info!("rewire-learner listening on {}", listener.local_addr()?);
+    let addr = listener.local_addr()?;
+    let line = startup::line("rewire-learner", startup::LISTENING, addr);
+    tracing::info!("{line}");
     run_server(listener, rewire_settings::shutdown_signal()).await
 }

@@ -6,6 +6,8 @@ use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
+use rewire_settings::startup;
+
 /// Runs serve until it logs its address (then kills it) or exits; the address or the output.
 fn serve(file: &str, envs: &[(&str, &str)], args: &[&str]) -> Result<String, String> {
     let mut child = serve_command(args)
@@ -17,8 +19,8 @@ fn serve(file: &str, envs: &[(&str, &str)], args: &[&str]) -> Result<String, Str
     let mut found = None;
     for line in BufReader::new(child.stderr.take().unwrap()).lines() {
         let line = line.unwrap();
-        if let Some((_, rest)) = line.split_once("listening on ") {
-            found = Some(rest.split_whitespace().next().unwrap_or("").to_string());
+        if let Some(addr) = startup::announced(&line, startup::LISTENING) {
+            found = Some(addr.split_whitespace().next().unwrap_or("").to_string());
             break;
         }
         output.push_str(&line);
@@ -79,7 +81,9 @@ fn serve_stops_on_sigterm() {
     let mut child = serve_command(&["--listen", "127.0.0.1:0"]).spawn().unwrap();
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
     assert!(
-        lines.by_ref().any(|l| l.unwrap().contains("listening on ")),
+        lines
+            .by_ref()
+            .any(|l| l.unwrap().contains(startup::LISTENING)),
         "serve did not come up"
     );
     let status = Command::new("kill")

@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::Parser;
 use rewire_attack::Method;
 use rewire_proxy::{AttackHook, Control, LoadedConfig, ProxyConfig, RewardHook, UpdateMode};
+use rewire_settings::startup;
 use serde::{Deserialize, Serialize};
 
 #[global_allocator]
@@ -97,8 +98,13 @@ async fn main() -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", args.control_listen))?;
     // The supervisor reads these lines to learn the ports.
-    println!("rewire-proxy listening on {}", listener.local_addr()?);
-    println!("rewire-proxy control on {}", control_listener.local_addr()?);
+    let addr = listener.local_addr()?;
+    println!(
+        "{}",
+        startup::line("rewire-proxy", startup::LISTENING, addr)
+    );
+    let addr = control_listener.local_addr()?;
+    println!("{}", startup::line("rewire-proxy", startup::CONTROL, addr));
     tracing::info!(attack = method.name(), upstream = %args.upstream, "rewire-proxy up");
     let config = ProxyConfig {
         upstream: args.upstream,

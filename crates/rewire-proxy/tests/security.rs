@@ -11,6 +11,7 @@ use std::process::Command;
 
 use common::{assert_serves, make_with, raw_session};
 use rewire_proto::v1::{self as pb, attack_client::AttackClient};
+use rewire_settings::startup;
 use rewire_testkit::{EnvServer, ProxyProcess};
 use tonic::Code;
 
@@ -75,7 +76,10 @@ async fn the_control_token_never_reaches_the_logs() {
         assert_eq!(calls(&control, None).await, 3);
         assert_serves(&proxy.url()).await;
         let output = proxy.process.output();
-        assert!(output.contains("control on 0.0.0.0:"), "{output}");
+        assert!(
+            output.contains(&format!("{}0.0.0.0:", startup::CONTROL)),
+            "{output}"
+        );
         assert!(
             output.lines().count() > 20,
             "trace logging was not on:\n{output}"

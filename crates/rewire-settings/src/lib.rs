@@ -21,9 +21,12 @@
 //! to a TOML table, overlays the file's keys and deserialises the result, so every value of the
 //! file gets the field's own type check.
 //!
-//! [`shutdown_signal`] is the other thing every rewire service shares: the signals it stops on.
+//! [`shutdown_signal`] is the other thing every rewire service shares: the signals it stops on;
+//! and [`startup`], the lines it prints once bound, which its launcher reads.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
+
+pub mod startup;
 
 use std::path::{Path, PathBuf};
 

@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 
+use rewire_settings::startup;
+
 /// The venv interpreter: `REWIRE_PYTHON`, else the workspace's `.venv/bin/python`.
 pub fn python() -> PathBuf {
     std::env::var_os("REWIRE_PYTHON")
@@ -57,8 +59,8 @@ impl Process {
                 match lines.next() {
                     Some(Ok(line)) => {
                         push_line(&output, &line);
-                        if let Some((_, rest)) = line.split_once(marker) {
-                            found.push(rest.trim().to_string());
+                        if let Some(addr) = startup::announced(&line, marker) {
+                            found.push(addr.to_string());
                             break;
                         }
                     }
@@ -153,17 +155,8 @@ impl EnvServer {
     /// Like [`EnvServer::start`], with extra flags (a later `--port` wins).
     pub fn start_with(args: &[&str]) -> Self {
         let mut command = Command::new(python());
-        command
-            .args([
-                "-m",
-                "rewire_envserver",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                "0",
-            ])
-            .args(args);
-        let (process, found) = Process::spawn(command, &["listening on "], false);
+        command.args(startup::ENVSERVER_ARGS).args(args);
+        let (process, found) = Process::spawn(command, &[startup::LISTENING], false);
         let addr = found[0].parse().expect("envserver printed a bad address");
         EnvServer { process, addr }
     }
@@ -220,7 +213,8 @@ impl ProxyProcess {
 
     /// Spawns a proxy command and waits for both listening lines.
     pub fn spawn(command: Command) -> Self {
-        let (process, found) = Process::spawn(command, &["listening on ", "control on "], true);
+        let (process, found) =
+            Process::spawn(command, &[startup::LISTENING, startup::CONTROL], true);
         let addr = found[0].parse().expect("proxy printed a bad address");
         let control: SocketAddr = found[1].parse().expect("proxy printed a bad address");
         // A wildcard bind (0.0.0.0) is reached on loopback.

@@ -10,6 +10,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use rewire_client::EnvSession;
+use rewire_settings::startup;
 use serde::{Deserialize, Serialize};
 
 use crate::rollout::RandomPolicy;
@@ -67,7 +68,8 @@ pub fn relay(args: &RelayArgs) -> Result<()> {
             .build()?;
         runtime.block_on(async {
             let listener = tokio::net::TcpListener::bind(args.listen).await?;
-            println!("relay listening on {}", listener.local_addr()?);
+            let addr = listener.local_addr()?;
+            println!("{}", startup::line("relay", startup::LISTENING, addr));
             loop {
                 let (mut agent, _) = listener.accept().await?;
                 let upstream = args.upstream;

@@ -9,6 +9,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
+use rewire_settings::startup;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient};
@@ -97,15 +98,8 @@ impl Supervisor {
     /// Starts the envserver on a free loopback port and waits until it is healthy.
     pub async fn start_envserver(&mut self, programs: &Programs) -> Result<SocketAddr> {
         let python = programs.python.clone();
-        let args = [
-            "-m",
-            "rewire_envserver",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            "0",
-        ];
-        self.start_service("envserver", &python, &args).await
+        self.start_service("envserver", &python, &startup::ENVSERVER_ARGS)
+            .await
     }
 
     /// Starts rewire-proxy on a free loopback port in front of `upstream` (logs to NAME.log).
@@ -142,7 +136,12 @@ impl Supervisor {
         args.extend(extra_args.iter().map(String::as_str));
         let program = programs.binary("rewire-proxy");
         let addrs = self
-            .start_announcing(name, &program, &args, &["listening on ", "control on "])
+            .start_announcing(
+                name,
+                &program,
+                &args,
+                &[startup::LISTENING, startup::CONTROL],
+            )
             .await?;
         Ok(ProxyAddrs {
             env: addrs[0],
@@ -156,7 +155,7 @@ impl Supervisor {
         let upstream = upstream.to_string();
         let args = ["bench", "relay", "--upstream", &upstream];
         Ok(self
-            .start_announcing("relay", &rewire, &args, &["listening on "])
+            .start_announcing("relay", &rewire, &args, &[startup::LISTENING])
             .await?[0])
     }
 
@@ -169,7 +168,7 @@ impl Supervisor {
         args: &[&str],
     ) -> Result<SocketAddr> {
         Ok(self
-            .start_announcing(name, program, args, &["listening on "])
+            .start_announcing(name, program, args, &[startup::LISTENING])
             .await?[0])
     }
 
@@ -200,8 +199,8 @@ impl Supervisor {
         let ready = tokio::time::timeout(READY_TIMEOUT, async {
             let mut found = Vec::new();
             while let Some(line) = lines.next_line().await? {
-                if let Some((_, addr)) = line.split_once(markers[found.len()]) {
-                    found.push(addr.trim().to_string());
+                if let Some(addr) = startup::announced(&line, markers[found.len()]) {
+                    found.push(addr.to_string());
                     if found.len() == markers.len() {
                         return Ok(Some(found));
                     }

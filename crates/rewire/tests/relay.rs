@@ -4,6 +4,7 @@
 use std::process::Command;
 
 use rewire_client::{Actions, BlockingEnvSession, StepBatch};
+use rewire_settings::startup;
 use rewire_testkit::{EnvServer, Process};
 
 fn episode_steps(endpoint: &str) -> (Vec<f32>, Vec<StepBatch>) {
@@ -25,8 +26,8 @@ fn a_session_through_the_relay_is_the_direct_one() {
     let upstream = envserver.url().trim_start_matches("http://").to_string();
     let mut command = Command::new(env!("CARGO_BIN_EXE_rewire"));
     command.args(["bench", "relay", "--upstream", &upstream]);
-    let (mut relay, addrs) = Process::spawn(command, &["listening on "], false);
-    let relayed = episode_steps(&format!("http://{}", addrs[0].trim()));
+    let (mut relay, addrs) = Process::spawn(command, &[startup::LISTENING], false);
+    let relayed = episode_steps(&format!("http://{}", addrs[0]));
     let direct = episode_steps(&envserver.url());
     assert_eq!(relayed, direct);
     assert!(
