@@ -22,10 +22,12 @@
 //! file gets the field's own type check.
 //!
 //! [`shutdown_signal`] is the other thing every rewire service shares: the signals it stops on;
-//! and [`startup`], the lines it prints once bound, which its launcher reads.
+//! [`startup`], the lines it prints once bound, which its launcher reads; and [`process`], what
+//! a launched service holds, which its launcher watches.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod process;
 pub mod startup;
 
 use std::path::{Path, PathBuf};

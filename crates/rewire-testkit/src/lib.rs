@@ -1,7 +1,7 @@
 //! Starts the real services for a test — the Python envserver, a rewire-proxy binary — on
 //! loopback, and kills them when their handles drop (by pid, never by name), so that no test
-//! leaves a process behind even when it panics. Also reads a process's open file descriptors
-//! and resident memory from `/proc`, for leak tests.
+//! leaves a process behind even when it panics. Also re-exports [`usage`] (a process's open file
+//! descriptors and resident memory, from `/proc`), for leak tests.
 #![forbid(unsafe_code)]
 
 use std::io::{BufRead, BufReader, Read};
@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 
+pub use rewire_settings::process::{usage, Usage};
 use rewire_settings::startup;
 
 /// The venv interpreter: `REWIRE_PYTHON`, else the workspace's `.venv/bin/python`.
@@ -239,27 +240,6 @@ impl ProxyProcess {
     pub fn control_url(&self) -> String {
         format!("http://{}", self.control)
     }
-}
-
-/// What a process holds, from `/proc/PID`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Usage {
-    /// Open file descriptors (`/proc/PID/fd`).
-    pub fds: usize,
-    /// Resident set size in KiB (`VmRSS` of `/proc/PID/status`).
-    pub rss_kib: u64,
-}
-
-/// The open fds and resident memory of process `pid` now.
-pub fn usage(pid: u32) -> std::io::Result<Usage> {
-    let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))?.count();
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
-    let rss_kib = status
-        .lines()
-        .find_map(|line| line.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .ok_or_else(|| std::io::Error::other("no VmRSS in /proc/PID/status"))?;
-    Ok(Usage { fds, rss_kib })
 }
 
 /// Writes a rewire-learner checkpoint of an untrained CartPole-v1 DQN (Q-network with one

@@ -23,6 +23,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rewire_client::{Actions, EnvSession};
 use rewire_proxy::audit::{AuditReader, AuditRow};
+use rewire_settings::process::{self, Usage};
 use serde::Serialize;
 
 use crate::rollout::RandomPolicy;
@@ -73,26 +74,8 @@ pub struct LoadArgs {
     pub keep_files: bool,
 }
 
-/// Open fds and resident memory of a process, from `/proc/PID`.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Usage {
-    /// Entries of `/proc/PID/fd`.
-    pub fds: usize,
-    /// `VmRSS` of `/proc/PID/status`, KiB.
-    pub rss_kib: u64,
-}
-
 fn usage(pid: u32) -> Result<Usage> {
-    let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))
-        .with_context(|| format!("process {pid} is gone"))?
-        .count();
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
-    let rss_kib = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .context("no VmRSS in /proc/PID/status")?;
-    Ok(Usage { fds, rss_kib })
+    process::usage(pid).with_context(|| format!("process {pid}"))
 }
 
 /// One sample of both services.
