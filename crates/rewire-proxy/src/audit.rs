@@ -127,7 +127,7 @@ pub enum ReadError {
     },
 }
 
-/// One audit row as [`SessionAudit::record`] wrote it. Numbers are parsed as f64; `as f32`
+/// One audit row as the proxy wrote it. Numbers are parsed as f64; `as f32`
 /// gives back the f32 observations and actions the agent saw.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AuditRow {
