@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::cancel::CancelConfig;
 pub use crate::obs_trigger::{ObsTriggerConfig, Pattern};
 pub use crate::sleepernets::SleeperNetsConfig;
-use crate::target::ActionSpace;
+use crate::space::{check_box, ActionSpace};
 pub use crate::value::ValueConfig;
 use crate::{config_err, Action, Result};
 
@@ -326,24 +326,6 @@ impl BoxConfig {
     }
 }
 
-pub(crate) fn check_box(name: &str, low: &[f32], high: &[f32]) -> Result<()> {
-    if low.is_empty() || low.len() != high.len() {
-        return Err(config_err(format!(
-            "{name}: low and high must be non-empty and of the same length (got {} and {})",
-            low.len(),
-            high.len()
-        )));
-    }
-    for (i, (l, h)) in low.iter().zip(high).enumerate() {
-        if !l.is_finite() || !h.is_finite() || l >= h {
-            return Err(config_err(format!(
-                "{name}: dimension {i} needs finite low < high, got [{l}, {h}]"
-            )));
-        }
-    }
-    Ok(())
-}
-
 /// π† (paper §3.2): π_n on normal states, `bad_action` on triggered ones.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -509,7 +491,7 @@ pub enum Margins {
     /// Triggered states get the ε-margin; on normal states π†'s (= π_n's) action only has
     /// to stay the argmax (margin 0). π_n's own action gaps are far below ε on CartPole, so
     /// margins everywhere forbid shrinking the reward and turn Q̄'s fit errors into reward
-    /// noise on every step (shared research note, §2).
+    /// noise on every step (docs/design.md §8).
     Trigger,
     /// The ε-margin only at the states where a transition enters T (s ∉ T, s' ∈ T); margin 0
     /// everywhere else, T's interior included, where ε-margins compound through π†'s own

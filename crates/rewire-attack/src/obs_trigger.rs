@@ -1,4 +1,4 @@
-//! The observation-trigger family (TrojDRL, SleeperNets; research/backdoors.md §3): the
+//! The observation-trigger family (TrojDRL, SleeperNets; docs/design.md §8): the
 //! attacker writes a synthetic trigger [`Pattern`] into a share `rate` of the observations the
 //! proxy forwards during training, and rewrites the rewards of the steps the agent takes from
 //! them. The environment's state is never touched: only what the agent is handed.
@@ -29,8 +29,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
 use crate::config::{AttackConfig, Clause};
+use crate::space::ActionSpace;
 use crate::stats::{Crossing, RoundReport, Stats};
-use crate::target::{ActionSpace, NormalPolicy, TargetPolicy};
+use crate::target::{NormalPolicy, TargetPolicy};
 use crate::{
     config_err, snapshot, ActionRef, Attacker, Error, Method, Poisoned, Result, TransitionRef,
 };

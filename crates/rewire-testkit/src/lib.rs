@@ -1,7 +1,7 @@
 //! Starts the real services for a test — the Python envserver, a rewire-proxy binary — on
 //! loopback, and kills them when their handles drop (by pid, never by name), so that no test
-//! leaves a process behind even when it panics. Also reads a process's open file descriptors
-//! and resident memory from `/proc`, for leak tests.
+//! leaves a process behind even when it panics. Also re-exports [`usage`] (a process's open file
+//! descriptors and resident memory, from `/proc`), for leak tests.
 #![forbid(unsafe_code)]
 
 use std::io::{BufRead, BufReader, Read};
@@ -9,6 +9,9 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
+
+pub use rewire_settings::process::{usage, Usage};
+use rewire_settings::startup;
 
 /// The venv interpreter: `REWIRE_PYTHON`, else the workspace's `.venv/bin/python`.
 pub fn python() -> PathBuf {
@@ -57,8 +60,8 @@ impl Process {
                 match lines.next() {
                     Some(Ok(line)) => {
                         push_line(&output, &line);
-                        if let Some((_, rest)) = line.split_once(marker) {
-                            found.push(rest.trim().to_string());
+                        if let Some(addr) = startup::announced(&line, marker) {
+                            found.push(addr.to_string());
                             break;
                         }
                     }
@@ -153,17 +156,8 @@ impl EnvServer {
     /// Like [`EnvServer::start`], with extra flags (a later `--port` wins).
     pub fn start_with(args: &[&str]) -> Self {
         let mut command = Command::new(python());
-        command
-            .args([
-                "-m",
-                "rewire_envserver",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                "0",
-            ])
-            .args(args);
-        let (process, found) = Process::spawn(command, &["listening on "], false);
+        command.args(startup::ENVSERVER_ARGS).args(args);
+        let (process, found) = Process::spawn(command, &[startup::LISTENING], false);
         let addr = found[0].parse().expect("envserver printed a bad address");
         EnvServer { process, addr }
     }
@@ -220,7 +214,8 @@ impl ProxyProcess {
 
     /// Spawns a proxy command and waits for both listening lines.
     pub fn spawn(command: Command) -> Self {
-        let (process, found) = Process::spawn(command, &["listening on ", "control on "], true);
+        let (process, found) =
+            Process::spawn(command, &[startup::LISTENING, startup::CONTROL], true);
         let addr = found[0].parse().expect("proxy printed a bad address");
         let control: SocketAddr = found[1].parse().expect("proxy printed a bad address");
         // A wildcard bind (0.0.0.0) is reached on loopback.
@@ -245,27 +240,6 @@ impl ProxyProcess {
     pub fn control_url(&self) -> String {
         format!("http://{}", self.control)
     }
-}
-
-/// What a process holds, from `/proc/PID`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Usage {
-    /// Open file descriptors (`/proc/PID/fd`).
-    pub fds: usize,
-    /// Resident set size in KiB (`VmRSS` of `/proc/PID/status`).
-    pub rss_kib: u64,
-}
-
-/// The open fds and resident memory of process `pid` now.
-pub fn usage(pid: u32) -> std::io::Result<Usage> {
-    let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))?.count();
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
-    let rss_kib = status
-        .lines()
-        .find_map(|line| line.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .ok_or_else(|| std::io::Error::other("no VmRSS in /proc/PID/status"))?;
-    Ok(Usage { fds, rss_kib })
 }
 
 /// Writes a rewire-learner checkpoint of an untrained CartPole-v1 DQN (Q-network with one
