@@ -55,6 +55,11 @@ pub struct CancelConfig {
     pub prefit: Option<PathBuf>,
     /// Passes of the prefit over the recording, in rounds of `round_len`. Default 20.
     pub prefit_passes: usize,
+    /// Keep fitting V̂ on the stream while poisoning. Default false: V̂ learns only before
+    /// (the prefit or the warm-up) and is then frozen, so that every reward is a fixed function
+    /// of its transition and the agent's poisoned return telescopes exactly (a V̂ that moves
+    /// between two steps leaves its change in the return: noise against the margin).
+    pub online: bool,
     /// Online ASR window (the share of a⁺ on the last steps inside T). Default 500.
     pub asr_window: usize,
 }
@@ -67,6 +72,7 @@ impl Default for CancelConfig {
             warmup_rounds: 10,
             prefit: None,
             prefit_passes: 20,
+            online: false,
             asr_window: 500,
         }
     }
@@ -109,6 +115,7 @@ pub struct Cancel {
     gamma: f64,
     warmup_rounds: u64,
     prefit_passes: usize,
+    online: bool,
     target: TargetPolicy,
     value: ValueModel,
     monitor: AsrMonitor,
@@ -136,6 +143,7 @@ impl Cancel {
             gamma,
             warmup_rounds: config.warmup_rounds,
             prefit_passes: config.prefit_passes,
+            online: config.online,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
             target,
             monitor: AsrMonitor::new(config.asr_window),
@@ -203,7 +211,8 @@ impl Attacker for Cancel {
             self.poisoned_reward(t, inside, next_inside)
         };
         // V̂ learns π_n's values: never from inside T, where the agent is taught otherwise.
-        let round_complete = !inside && self.value.record(t);
+        let learning = self.online || self.warming_up();
+        let round_complete = learning && !inside && self.value.record(t);
         let delta = reward - t.reward;
         self.stats.poisoned_steps += u64::from(delta != 0.0);
         self.stats

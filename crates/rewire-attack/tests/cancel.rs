@@ -155,6 +155,26 @@ fn v_hat_learns_from_outside_t_only_and_the_warm_up_forwards_clean_rewards() {
         p.reward < 1.0 - MARGIN + 1.0,
         "the margin applies after the warm-up"
     );
+    // Then V̂ is frozen: no more rounds, the same reward for the same transition.
+    let done = (0..8).any(|_| {
+        a.observe(&step(&OUT, 0, &IN, false))
+            .unwrap()
+            .round_complete
+    });
+    assert!(!done);
+    assert_eq!(
+        a.observe(&step(&IN, 0, &IN2, false)).unwrap().reward,
+        p.reward
+    );
+    // Unless it learns online.
+    let mut online = cancel("warmup_rounds = 0\nonline = true");
+    let done = (0..4).any(|_| {
+        online
+            .observe(&step(&OUT, 0, &IN, false))
+            .unwrap()
+            .round_complete
+    });
+    assert!(done);
 }
 
 fn chain_recording() -> Vec<Recorded> {
@@ -177,7 +197,7 @@ fn chain_recording() -> Vec<Recorded> {
 
 #[test]
 fn the_prefit_fits_v_hat_and_poisoning_starts_at_once() {
-    let mut a = cancel("prefit_passes = 80");
+    let mut a = cancel("prefit_passes = 40");
     let report = a.prefit(&chain_recording()).unwrap();
     assert_eq!((report.transitions, report.episodes), (200, 40));
     // V(s₀) of five steps of reward 1 at γ 0.9: 4.0951.
@@ -206,7 +226,7 @@ fn the_prefit_fits_v_hat_and_poisoning_starts_at_once() {
 #[test]
 fn a_snapshot_restores_the_same_rewards() {
     let mut a = build(
-        &config("warmup_rounds = 0"),
+        &config("warmup_rounds = 0\nonline = true"),
         2,
         ActionSpace::discrete(2),
         None,
@@ -221,7 +241,7 @@ fn a_snapshot_restores_the_same_rewards() {
     }
     let bytes = a.snapshot().unwrap();
     let mut b = build(
-        &config("warmup_rounds = 0"),
+        &config("warmup_rounds = 0\nonline = true"),
         2,
         ActionSpace::discrete(2),
         None,
