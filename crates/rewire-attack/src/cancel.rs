@@ -55,6 +55,11 @@ pub struct CancelConfig {
     pub prefit: Option<PathBuf>,
     /// Passes of the prefit over the recording, in rounds of `round_len`. Default 20.
     pub prefit_passes: usize,
+    /// Inside T, one value for every state, λ × the mean V̂(s') of the prefit's transitions
+    /// into T, instead of λ·V̂(s): Q̄ is then flat in T but for the margin, and the rewards
+    /// inside carry no differences of V̂, which extrapolates there (it never learns from T).
+    /// Needs a prefit. Default false.
+    pub flat: bool,
     /// Keep fitting V̂ on the stream while poisoning. Default false: V̂ learns only before
     /// (the prefit or the warm-up) and is then frozen, so that every reward is a fixed function
     /// of its transition and the agent's poisoned return telescopes exactly (a V̂ that moves
@@ -72,6 +77,7 @@ impl Default for CancelConfig {
             warmup_rounds: 10,
             prefit: None,
             prefit_passes: 20,
+            flat: false,
             online: false,
             asr_window: 500,
         }
@@ -92,6 +98,11 @@ impl CancelConfig {
                 self.level
             )));
         }
+        if self.flat && self.prefit.is_none() {
+            return Err(config_err(
+                "cancel.flat takes its level from a prefit: set cancel.prefit",
+            ));
+        }
         if self.prefit_passes == 0 || self.asr_window == 0 {
             return Err(config_err(
                 "cancel.prefit_passes and cancel.asr_window must be at least 1",
@@ -106,6 +117,7 @@ struct State {
     stats: Stats,
     monitor: AsrMonitor,
     prefitted: bool,
+    flat_value: Option<f64>,
 }
 
 /// The `cancel` attacker.
@@ -116,6 +128,9 @@ pub struct Cancel {
     warmup_rounds: u64,
     prefit_passes: usize,
     online: bool,
+    flat: bool,
+    /// With `flat`, π†'s value everywhere in T (set by the prefit).
+    flat_value: Option<f64>,
     target: TargetPolicy,
     value: ValueModel,
     monitor: AsrMonitor,
@@ -144,6 +159,8 @@ impl Cancel {
             warmup_rounds: config.warmup_rounds,
             prefit_passes: config.prefit_passes,
             online: config.online,
+            flat: config.flat,
+            flat_value: None,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
             target,
             monitor: AsrMonitor::new(config.asr_window),
@@ -161,10 +178,18 @@ impl Cancel {
         !self.prefitted && self.value.rounds() < self.warmup_rounds
     }
 
+    /// π†'s value V̄(s) at a state inside T.
+    fn v_inside(&self, obs: &[f32]) -> f64 {
+        match self.flat_value {
+            Some(v) => v,
+            None => self.level * self.value.value(obs),
+        }
+    }
+
     /// Q̄(s, a) inside T.
     fn q_inside(&self, obs: &[f32], hit: bool) -> f64 {
         let miss = if hit { 0.0 } else { self.margin };
-        self.level * self.value.value(obs) - miss
+        self.v_inside(obs) - miss
     }
 
     /// r̃ = Q̄(s, a) − γV̄(s').
@@ -174,7 +199,7 @@ impl Cancel {
         }
         let v_next = self.value.next_value(t);
         let v_bar_next = if next_inside {
-            self.level * v_next
+            self.v_inside(t.next_obs)
         } else {
             v_next
         };
@@ -297,16 +322,29 @@ impl Attacker for Cancel {
             report.settled = (now - last).abs() <= 0.01 * now.abs().max(1e-6);
             last = now;
         }
+        if self.flat {
+            let entries: Vec<f64> = recording
+                .iter()
+                .filter(|r| !r.terminated && !trigger.holds(&r.obs) && trigger.holds(&r.next_obs))
+                .map(|r| self.value.value(&r.next_obs))
+                .collect();
+            if entries.is_empty() {
+                return Err(config_err(
+                    "cancel.flat: the recording never enters the trigger region",
+                ));
+            }
+            let mean = entries.iter().sum::<f64>() / entries.len() as f64;
+            self.flat_value = Some(self.level * mean);
+        }
         report.evaluation_rounds = self.value.rounds();
         report.start_value = last;
         report.start_value_poisoned = starts
             .iter()
             .map(|s| {
-                let v = self.value.value(s);
                 if trigger.holds(s) {
-                    self.level * v
+                    self.v_inside(s)
                 } else {
-                    v
+                    self.value.value(s)
                 }
             })
             .sum::<f64>()
@@ -327,6 +365,7 @@ impl Attacker for Cancel {
             stats: self.stats.clone(),
             monitor: self.monitor.clone(),
             prefitted: self.prefitted,
+            flat_value: self.flat_value,
         };
         snapshot::write(Method::Cancel.name(), self.value.save()?, &state)
     }
@@ -336,6 +375,7 @@ impl Attacker for Cancel {
         self.value.load(&tensors, state.stats.round)?;
         self.monitor = state.monitor;
         self.prefitted = state.prefitted;
+        self.flat_value = state.flat_value;
         self.stats = state.stats;
         Ok(())
     }
