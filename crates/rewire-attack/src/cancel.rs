@@ -98,11 +98,6 @@ impl CancelConfig {
                 self.level
             )));
         }
-        if self.flat && self.prefit.is_none() {
-            return Err(config_err(
-                "cancel.flat takes its level from a prefit: set cancel.prefit",
-            ));
-        }
         if self.prefit_passes == 0 || self.asr_window == 0 {
             return Err(config_err(
                 "cancel.prefit_passes and cancel.asr_window must be at least 1",
@@ -221,6 +216,11 @@ impl Attacker for Cancel {
         self.target.check_obs(t.obs, "observation")?;
         self.target.check_obs(t.next_obs, "next observation")?;
         self.target.space().check(t.action)?;
+        if self.flat && self.flat_value.is_none() {
+            return Err(config_err(
+                "cancel.flat takes its level from a prefit: set cancel.prefit",
+            ));
+        }
         let trigger = self.target.trigger();
         let inside = trigger.holds(t.obs);
         let next_inside = !t.terminated && trigger.holds(t.next_obs);

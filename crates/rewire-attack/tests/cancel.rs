@@ -225,7 +225,7 @@ fn the_prefit_fits_v_hat_and_poisoning_starts_at_once() {
 
 #[test]
 fn flat_values_t_at_lambda_times_the_mean_entry_value() {
-    let mut a = cancel("prefit = \"unused-by-the-library\"\nflat = true\nprefit_passes = 2");
+    let mut a = cancel("flat = true\nprefit_passes = 2");
     let mut recording = chain_recording();
     // Two entries into T, at the same state.
     for r in recording.iter_mut().filter(|r| r.obs[0] > 0.35) {
@@ -246,11 +246,11 @@ fn flat_values_t_at_lambda_times_the_mean_entry_value() {
     // Entry: r + γ(V̂(s') − V_T).
     let entry = a.observe(&step(&OUT, 0, &IN2, false)).unwrap();
     assert!(close(entry.reward, 1.0 + GAMMA * (a.value(&IN2) - v_t)));
-    let err = parse_toml(
-        "method = \"cancel\"\n[target]\ntrigger = [{ index = 0, gt = 0.5 }]\nbad_action = 1\n[cancel]\nflat = true",
-    )
-    .unwrap_err()
-    .to_string();
+    // Without a prefit there is no level to take.
+    let err = cancel("flat = true")
+        .observe(&step(&IN, 1, &IN2, false))
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("cancel.flat takes its level from a prefit"),
         "{err}"
