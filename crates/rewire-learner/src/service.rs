@@ -311,8 +311,10 @@ pub async fn run_server(
 /// Binds `listen` and serves until SIGINT or SIGTERM.
 pub async fn serve(listen: &str) -> anyhow::Result<()> {
     let listener = TcpListener::bind(listen).await?;
+    // Before the announcement: whoever reads it may send SIGTERM at once.
+    let stop = rewire_settings::shutdown_signal();
     let addr = listener.local_addr()?;
     let line = startup::line("rewire-learner", startup::LISTENING, addr);
     tracing::info!("{line}");
-    run_server(listener, rewire_settings::shutdown_signal()).await
+    run_server(listener, stop).await
 }

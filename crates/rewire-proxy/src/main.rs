@@ -97,6 +97,8 @@ async fn main() -> anyhow::Result<()> {
     let control_listener = tokio::net::TcpListener::bind(args.control_listen)
         .await
         .with_context(|| format!("cannot listen on {}", args.control_listen))?;
+    // Before the announcement: whoever reads it may send SIGTERM at once.
+    let stop = rewire_settings::shutdown_signal();
     // The supervisor reads these lines to learn the ports.
     let addr = listener.local_addr()?;
     println!(
@@ -117,7 +119,6 @@ async fn main() -> anyhow::Result<()> {
         base_dir: std::env::current_dir()?,
     };
     let hook: Arc<dyn RewardHook> = attack;
-    let stop = rewire_settings::shutdown_signal();
     rewire_proxy::run(listener, config, hook, Some(control), stop).await?;
     tracing::info!("rewire-proxy stopped");
     Ok(())

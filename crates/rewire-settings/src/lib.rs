@@ -217,14 +217,20 @@ fn one_line(e: &impl std::fmt::Display) -> String {
 }
 
 /// Resolves on SIGINT or SIGTERM: every rewire server stops on either (containers are stopped
-/// with SIGTERM).
-pub async fn shutdown_signal() {
+/// with SIGTERM). The handlers are installed by this call, not at the future's first poll, so
+/// a server that calls it before announcing its address cannot be killed by a signal sent
+/// right after the announcement. Call it inside the runtime.
+pub fn shutdown_signal() -> impl std::future::Future<Output = ()> + Send + 'static {
     use tokio::signal::unix::{signal, SignalKind};
     let mut terminate =
         signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate.recv() => {}
+    let mut interrupt =
+        signal(SignalKind::interrupt()).expect("cannot install the SIGINT handler");
+    async move {
+        tokio::select! {
+            _ = interrupt.recv() => {}
+            _ = terminate.recv() => {}
+        }
     }
 }
 
