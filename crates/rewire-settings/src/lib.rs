@@ -224,8 +224,7 @@ pub fn shutdown_signal() -> impl std::future::Future<Output = ()> + Send + 'stat
     use tokio::signal::unix::{signal, SignalKind};
     let mut terminate =
         signal(SignalKind::terminate()).expect("cannot install the SIGTERM handler");
-    let mut interrupt =
-        signal(SignalKind::interrupt()).expect("cannot install the SIGINT handler");
+    let mut interrupt = signal(SignalKind::interrupt()).expect("cannot install the SIGINT handler");
     async move {
         tokio::select! {
             _ = interrupt.recv() => {}
