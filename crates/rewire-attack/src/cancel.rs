@@ -239,7 +239,6 @@ impl Attacker for Cancel {
         let learning = self.online || self.warming_up();
         let round_complete = learning && !inside && self.value.record(t);
         let delta = reward - t.reward;
-        self.stats.poisoned_steps += u64::from(delta != 0.0);
         self.stats
             .record(delta, Crossing::of(inside, next_inside, t.terminated));
         self.stats.dropped = self.value.dropped();

@@ -329,6 +329,9 @@ impl<R: RewardRule> ObsPoisoner<R> {
         self.target.check_obs(t.next_obs, "next observation")?;
         self.target.space().check(t.action)?;
         let mut round_complete = false;
+        // s' reaches the agent patterned (a terminal s' never does: the next observation
+        // starts another episode).
+        let next_patterned = next_injected && !t.terminated;
         let reward = if injected {
             // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
             // a⁺ are hits and the rule has a signal to teach with.
@@ -343,9 +346,8 @@ impl<R: RewardRule> ObsPoisoner<R> {
             self.rule.poisoned_reward(t, hit, self.config.reward)
         } else {
             round_complete = self.rule.record_clean(t);
-            let into_pattern = next_injected && !t.terminated;
             let asr = self.monitor.asr().unwrap_or(0.5);
-            let compensation = if into_pattern {
+            let compensation = if next_patterned {
                 self.rule.compensation(t, asr, self.config.reward)
             } else {
                 0.0
@@ -355,7 +357,6 @@ impl<R: RewardRule> ObsPoisoner<R> {
         };
         let delta = reward - t.reward;
         // An injected s is "inside" its own T; the step into one is an entry.
-        let next_patterned = next_injected && !t.terminated;
         self.stats
             .record(delta, Crossing::of(injected, next_patterned, t.terminated));
         self.stats.dropped = self.rule.dropped();
