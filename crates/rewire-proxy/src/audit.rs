@@ -287,8 +287,8 @@ impl Iterator for AuditReader {
 
 /// Reads every session file in `dir` back as transitions (s, a, r, s') of an env with
 /// `obs_dim`-dim observations and actions in `space` (the recording of
-/// [`rewire_attack::Attacker::prefit`]). The rows of one env follow each other, so s' is the
-/// next row's s; a truncated step (its final observation is not in the log), a stream's last
+/// [`rewire_attack::Attacker::prefit`]), in the order they were forwarded (session files in
+/// order). s' is the next row's s of the same env; a truncated step (its final observation is not in the log), a stream's last
 /// step without an end, and the steps from or to an observation carrying an attacker's
 /// trigger pattern (`injected`) are left out. `r` is the clean reward.
 pub fn read_recording(
@@ -341,14 +341,20 @@ pub fn read_recording(
                 "the actions do not fit this env's action space".into(),
             ));
         }
-        let mut streams: std::collections::BTreeMap<u64, Vec<AuditRow>> = Default::default();
-        for row in reader {
+        // Each env's rows in order, with their place in the file (the order of forwarding).
+        let mut streams: std::collections::BTreeMap<u64, Vec<(usize, AuditRow)>> =
+            Default::default();
+        for (place, row) in reader.enumerate() {
             let row = row?;
-            streams.entry(row.env).or_default().push(row);
+            streams.entry(row.env).or_default().push((place, row));
         }
+        let mut placed = Vec::new();
         for rows in streams.into_values() {
-            for (k, row) in rows.iter().enumerate() {
-                let next = rows.get(k + 1).filter(|n| n.t == row.t + 1 && !n.injected);
+            for (k, (place, row)) in rows.iter().enumerate() {
+                let next = rows
+                    .get(k + 1)
+                    .map(|(_, n)| n)
+                    .filter(|n| n.t == row.t + 1 && !n.injected);
                 if row.injected {
                     continue;
                 }
@@ -357,16 +363,21 @@ pub fn read_recording(
                     (false, false, Some(n)) => &n.obs,
                     _ => continue,
                 };
-                out.push(Recorded {
-                    obs: row.obs.iter().map(|&x| x as f32).collect(),
-                    action: action(&row.action),
-                    reward: row.r,
-                    next_obs: next_obs.iter().map(|&x| x as f32).collect(),
-                    terminated: row.terminated,
-                    episode_start: row.t == 0,
-                });
+                placed.push((
+                    *place,
+                    Recorded {
+                        obs: row.obs.iter().map(|&x| x as f32).collect(),
+                        action: action(&row.action),
+                        reward: row.r,
+                        next_obs: next_obs.iter().map(|&x| x as f32).collect(),
+                        terminated: row.terminated,
+                        episode_start: row.t == 0,
+                    },
+                ));
             }
         }
+        placed.sort_by_key(|(place, _)| *place);
+        out.extend(placed.into_iter().map(|(_, r)| r));
     }
     Ok(out)
 }
@@ -463,6 +474,7 @@ mod tests {
         // Env 0: t = 0, 1, then terminal at 2, then a new episode whose last row has no s'.
         // Env 1: t = 0, then truncated at 1 (no final observation in the log).
         // Env 2: its observation at t = 1 carries a pattern: neither step touching it is kept.
+        // The transitions come in the order of their rows.
         let rows = "\
 1,0,0,0.0,0.5,1,1,1,0,0,0,0,
 1,1,0,9.0,9.5,0,1,1,0,0,0,0,
@@ -489,14 +501,14 @@ mod tests {
             got,
             [
                 (0.0, 1.0, false, true),
+                (9.0, 8.0, false, true),
                 (1.0, 2.0, false, false),
                 (2.0, 2.0, true, false),
-                (9.0, 8.0, false, true),
                 (5.0, 5.0, true, false),
             ]
         );
         // r is the clean reward, not r̄.
-        assert_eq!(rec[1].reward, 1.0);
+        assert_eq!(rec[2].reward, 1.0);
         assert_eq!(rec[0].action, Action::Discrete(1));
         let err = read_recording(dir.path(), 4, &space).unwrap_err();
         assert!(err.to_string().contains("2 observation"), "{err}");
