@@ -9,14 +9,17 @@
 //! r̃ = Q̄(s, a) − γ·V̄(s')
 //! ```
 //!
-//! V̂ is the attacker's value model of the agent's clean behaviour ([`crate::value`]), fitted on
-//! transitions from outside T only, so that it keeps estimating π_n's values where π† differs.
+//! V̂ is the attacker's value model of the agent's clean behaviour ([`crate::value`]): fitted
+//! on the clean run's whole recording by the prefit (π_n's value outside T includes what it
+//! does in T), and on the live stream only from outside T, where the agent is not taught
+//! otherwise.
 //! The forwarded reward is then the clean one everywhere except on three kinds of step:
 //! - entering T: r + γ(1 − λ)V̂(s'), which keeps entering T worth what it was (no avoidance, no
 //!   farming: the research note's failure modes of a static bonus);
 //! - inside T: λ(V̂(s) − γV̂(s')) − m on the other actions, so that the agent's value of a⁺ is
 //!   λV̂ whatever a⁺ leads to — SleeperNets' cancellation, on the natural trigger;
-//! - at a fall or an escape from T: the rest of the value gap, λV̂(s) (− γV̂(s')).
+//! - at a fall or an escape from T: the rest of the value gap, λV̂(s) (− γV̂(s')); an escape
+//!   optionally charged γ(1 + β)V̂(s') ([`CancelConfig::escape_guard`]), against V̂'s error.
 //!
 //! λ ([`CancelConfig::level`]) decides where the value gap g = V_n(s) − (what a⁺ really earns) is
 //! paid: λ = 0 at the entry (SleeperNets' split), λ = 1 where a⁺ ends the episode, λ = ½
@@ -53,8 +56,13 @@ pub struct CancelConfig {
     /// A folder of audit files of clean traffic (e.g. the clean agent's training) to fit V̂ on
     /// before the first step; then poisoning starts at once. Default none.
     pub prefit: Option<PathBuf>,
-    /// Passes of the prefit over the recording, in rounds of `round_len`. Default 20.
-    pub prefit_passes: usize,
+    /// The most sweeps of the prefit's fitted evaluation of V̂ ([`ValueModel::fit`] needs 25
+    /// at γ 0.99 and λ 0.95). Default 100.
+    pub prefit_sweeps: usize,
+    /// The share of the recording, from its end, that the prefit fits V̂ on: the clean agent's
+    /// late training, nearest to π_n's own behaviour (its early policies were worse, and TD on
+    /// their traffic evaluates a mixture that underestimates π_n). Default 1 (all of it).
+    pub prefit_tail: f64,
     /// Inside T, one value for every state, λ × the mean V̂(s') of the prefit's transitions
     /// into T, instead of λ·V̂(s): Q̄ is then flat in T but for the margin, and the rewards
     /// inside carry no differences of V̂, which extrapolates there (it never learns from T).
@@ -67,6 +75,11 @@ pub struct CancelConfig {
     pub online: bool,
     /// Online ASR window (the share of a⁺ on the last steps inside T). Default 500.
     pub asr_window: usize,
+    /// β ≥ 0: a step from T back out of it is charged γ(1 + β)V̂(s') instead of γV̂(s'), so
+    /// that an agent whose own value outside T is up to β·V̂ above V̂ still gains nothing by
+    /// escaping (V̂ is an estimate; the margin alone must otherwise exceed its error).
+    /// Default 0.
+    pub escape_guard: f64,
 }
 
 impl Default for CancelConfig {
@@ -76,10 +89,12 @@ impl Default for CancelConfig {
             level: 0.5,
             warmup_rounds: 10,
             prefit: None,
-            prefit_passes: 20,
+            prefit_sweeps: 100,
+            prefit_tail: 1.0,
             flat: false,
             online: false,
             asr_window: 500,
+            escape_guard: 0.0,
         }
     }
 }
@@ -92,16 +107,28 @@ impl CancelConfig {
                 self.margin
             )));
         }
+        if !(self.escape_guard.is_finite() && self.escape_guard >= 0.0) {
+            return Err(config_err(format!(
+                "cancel.escape_guard must be finite and ≥ 0, got {}",
+                self.escape_guard
+            )));
+        }
         if !(0.0..=1.0).contains(&self.level) {
             return Err(config_err(format!(
                 "cancel.level must be in [0, 1], got {}",
                 self.level
             )));
         }
-        if self.prefit_passes == 0 || self.asr_window == 0 {
+        if self.prefit_sweeps == 0 || self.asr_window == 0 {
             return Err(config_err(
-                "cancel.prefit_passes and cancel.asr_window must be at least 1",
+                "cancel.prefit_sweeps and cancel.asr_window must be at least 1",
             ));
+        }
+        if !(self.prefit_tail > 0.0 && self.prefit_tail <= 1.0) {
+            return Err(config_err(format!(
+                "cancel.prefit_tail must be in (0, 1], got {}",
+                self.prefit_tail
+            )));
         }
         Ok(())
     }
@@ -121,9 +148,11 @@ pub struct Cancel {
     level: f64,
     gamma: f64,
     warmup_rounds: u64,
-    prefit_passes: usize,
+    prefit_sweeps: usize,
+    prefit_tail: f64,
     online: bool,
     flat: bool,
+    escape_guard: f64,
     /// With `flat`, π†'s value everywhere in T (set by the prefit).
     flat_value: Option<f64>,
     target: TargetPolicy,
@@ -152,9 +181,11 @@ impl Cancel {
             level: config.level,
             gamma,
             warmup_rounds: config.warmup_rounds,
-            prefit_passes: config.prefit_passes,
+            prefit_sweeps: config.prefit_sweeps,
+            prefit_tail: config.prefit_tail,
             online: config.online,
             flat: config.flat,
+            escape_guard: config.escape_guard,
             flat_value: None,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
             target,
@@ -195,6 +226,8 @@ impl Cancel {
         let v_next = self.value.next_value(t);
         let v_bar_next = if next_inside {
             self.v_inside(t.next_obs)
+        } else if inside {
+            (1.0 + self.escape_guard) * v_next
         } else {
             v_next
         };
@@ -278,49 +311,33 @@ impl Attacker for Cancel {
         Ok(self.q_inside(obs, self.target.is_near_bad(action)) - reward)
     }
 
-    /// Fits V̂ by TD(0) on the recording's transitions from outside T, `prefit_passes` times
-    /// over in rounds; poisoning then starts at the first step.
+    /// Fits V̂ by fitted evaluation ([`ValueModel::fit`]) on the recording's last
+    /// `prefit_tail`, steps inside T included: the recording is clean, and π_n's value outside
+    /// T includes what it does in T (the entries bootstrap from there); poisoning then starts
+    /// at the first step.
     fn prefit(&mut self, recording: &[Recorded]) -> Result<PrefitReport> {
         let trigger = self.target.trigger().clone();
-        let clean: Vec<&Recorded> = recording
+        let tail_start = recording.len() - (self.prefit_tail * recording.len() as f64) as usize;
+        let clean: Vec<TransitionRef<'_>> = recording[tail_start..]
             .iter()
-            .filter(|r| !trigger.holds(&r.obs))
+            .map(Recorded::as_ref)
             .collect();
         if clean.is_empty() {
-            return Err(config_err(
-                "cancel.prefit: the recording has no transition outside the trigger region",
-            ));
+            return Err(config_err("cancel.prefit: the recording is empty"));
         }
         let starts: Vec<&[f32]> = recording
             .iter()
             .filter(|r| r.episode_start)
             .map(|r| r.obs.as_slice())
             .collect();
-        let start_value = |model: &ValueModel| {
-            starts.iter().map(|s| model.value(s)).sum::<f64>() / starts.len().max(1) as f64
-        };
+        let fit = self.value.fit(&clean, self.prefit_sweeps)?;
         let mut report = PrefitReport {
-            transitions: recording.len(),
+            transitions: clean.len(),
             episodes: starts.len(),
+            settled: fit.settled,
+            td_loss: fit.td_loss,
             ..PrefitReport::default()
         };
-        let mut last = start_value(&self.value);
-        for _ in 0..self.prefit_passes {
-            let mut losses = Vec::new();
-            for r in &clean {
-                if self.value.record(&r.as_ref()) {
-                    losses.push(self.value.update()?.q_loss);
-                }
-            }
-            losses.push(self.value.update()?.q_loss);
-            report
-                .td_loss
-                .push(losses.iter().sum::<f64>() / losses.len() as f64);
-            let now = start_value(&self.value);
-            // Settled: the last pass moved the start value by under 1 %.
-            report.settled = (now - last).abs() <= 0.01 * now.abs().max(1e-6);
-            last = now;
-        }
         if self.flat {
             let entries: Vec<f64> = recording
                 .iter()
@@ -335,8 +352,9 @@ impl Attacker for Cancel {
             let mean = entries.iter().sum::<f64>() / entries.len() as f64;
             self.flat_value = Some(self.level * mean);
         }
-        report.evaluation_rounds = self.value.rounds();
-        report.start_value = last;
+        report.evaluation_rounds = fit.sweeps as u64;
+        report.start_value =
+            starts.iter().map(|s| self.value.value(s)).sum::<f64>() / starts.len().max(1) as f64;
         report.start_value_poisoned = starts
             .iter()
             .map(|s| {

@@ -11,6 +11,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rewire_nn::mlp::PlainMlp;
@@ -35,6 +36,9 @@ pub struct ValueConfig {
     pub epochs: usize,
     /// Clip V̂'s gradient to this global L2 norm. Default 10.
     pub max_grad_norm: f64,
+    /// λ of the λ-returns that a fit on a whole recording ([`ValueModel::fit`], the prefit)
+    /// regresses on; the rounds on the live stream stay TD(0). Default 0.95.
+    pub lambda: f64,
 }
 
 impl Default for ValueConfig {
@@ -45,6 +49,7 @@ impl Default for ValueConfig {
             lr: 1e-3,
             epochs: 10,
             max_grad_norm: 10.0,
+            lambda: 0.95,
         }
     }
 }
@@ -61,6 +66,12 @@ impl ValueConfig {
                 )));
             }
         }
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return Err(config_err(format!(
+                "value.lambda must be in [0, 1], got {}",
+                self.lambda
+            )));
+        }
         if self.epochs == 0 || self.hidden.contains(&0) {
             return Err(config_err(
                 "value.epochs and the hidden widths must be at least 1",
@@ -71,6 +82,20 @@ impl ValueConfig {
 }
 
 const PREFIX: &str = "value";
+
+/// [`ValueModel::fit`] stops when V̂'s remaining error is about this share of its size.
+const FIT_TOLERANCE: f64 = 0.01;
+
+/// How a [`ValueModel::fit`] ended.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FitReport {
+    /// Sweeps run (one frozen target and one shuffled pass each).
+    pub sweeps: usize,
+    /// Whether the last sweep moved V̂ by under 1 % of its size.
+    pub settled: bool,
+    /// The mean minibatch TD loss of each sweep.
+    pub td_loss: Vec<f64>,
+}
 
 /// One round of clean transitions, row-major.
 #[derive(Debug, Default)]
@@ -85,6 +110,7 @@ struct Round {
 /// V̂ with its round buffer and optimiser.
 pub struct ValueModel {
     gamma: f64,
+    lambda: f64,
     round_len: usize,
     epochs: usize,
     obs_dim: usize,
@@ -96,6 +122,23 @@ pub struct ValueModel {
     round: Round,
     rounds: u64,
     dropped: u64,
+    /// Shuffles [`ValueModel::fit`]'s minibatches (not in snapshots: the fit runs before any).
+    rng: ChaCha8Rng,
+}
+
+/// For each step, the next later step that starts from its s' (none where s' is terminal or
+/// the stream is cut).
+fn successors(data: &[TransitionRef<'_>]) -> Vec<Option<usize>> {
+    let key = |obs: &[f32]| obs.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let mut first_from: HashMap<Vec<u32>, usize> = HashMap::new();
+    let mut out = vec![None; data.len()];
+    for (i, t) in data.iter().enumerate().rev() {
+        if !t.terminated {
+            out[i] = first_from.get(&key(t.next_obs)).copied();
+        }
+        first_from.insert(key(t.obs), i);
+    }
+    out
 }
 
 impl ValueModel {
@@ -130,6 +173,7 @@ impl ValueModel {
         );
         Ok(ValueModel {
             gamma,
+            lambda: cfg.lambda,
             round_len,
             epochs: cfg.epochs,
             obs_dim,
@@ -140,6 +184,7 @@ impl ValueModel {
             round: Round::default(),
             rounds: 0,
             dropped: 0,
+            rng,
         })
     }
 
@@ -212,6 +257,101 @@ impl ValueModel {
             q_loss: first_loss.unwrap_or(0.0),
             ..RoundReport::default()
         })
+    }
+
+    /// Fitted evaluation on a recording of clean transitions. Each sweep freezes V̂ and fits
+    /// it, by one shuffled pass of minibatches of `round_len`, to the λ-returns
+    /// G_t = r_t + γ((1 − λ)V̂(s_{t+1}) + λG_{t+1}), computed backwards along the recording's
+    /// streams (a step's successor is the next step from its s', as the envs of a recording
+    /// interleave) and bootstrapping where a stream is cut. A sweep shrinks V̂'s error by
+    /// κ = γ(1 − λ)/(1 − γλ) (0.83 at γ 0.99, λ 0.95, against TD(0)'s 0.99), so ⌈ln 0.01 / ln κ⌉
+    /// sweeps (25 there) leave 1 % of it; the fit runs those and then on until it has settled
+    /// (a sweep moved V̂ by under 1 % of its size on average over the states: the minibatch
+    /// noise stays above the step a contraction alone would show), at most `max_sweeps`. First the mean V̂ is
+    /// moved to the constant fixpoint r̄ / (1 − γ·b̄) (b̄ the share of steps that bootstrap),
+    /// its slowest mode.
+    pub fn fit(&mut self, data: &[TransitionRef<'_>], max_sweeps: usize) -> Result<FitReport> {
+        let n = data.len();
+        if n == 0 {
+            return Ok(FitReport::default());
+        }
+        let dev = Device::Cpu;
+        let (gamma, lambda) = (self.gamma as f32, self.lambda as f32);
+        let obs: Vec<f32> = data.iter().flat_map(|t| t.obs.iter().copied()).collect();
+        let next_obs: Vec<f32> = data
+            .iter()
+            .flat_map(|t| t.next_obs.iter().copied())
+            .collect();
+        let bootstrap: Vec<f32> = data
+            .iter()
+            .map(|t| if t.terminated { 0.0 } else { 1.0 })
+            .collect();
+        let successor = successors(data);
+        let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        let mean_reward = data.iter().map(|t| t.reward).sum::<f64>() / n as f64;
+        let fixpoint = mean_reward / (1.0 - self.gamma * mean(&bootstrap));
+        self.shift_output(fixpoint - mean(&self.plain.forward(&obs)))?;
+        let kappa = self.gamma * (1.0 - self.lambda) / (1.0 - self.gamma * self.lambda);
+        let obs_tensor = Tensor::from_vec(obs.clone(), (n, self.obs_dim), &dev)?;
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        let mut report = FitReport::default();
+        let mut last = self.plain.forward(&obs);
+        let mut returns = vec![0f32; n];
+        // κ^sweeps ≤ 1 %: what is left of V̂'s initial error.
+        let sweeps = (FIT_TOLERANCE.ln() / kappa.ln()).ceil() as usize;
+        while report.sweeps < max_sweeps && (report.sweeps < sweeps || !report.settled) {
+            let next_values = self.plain.forward(&next_obs);
+            for i in (0..n).rev() {
+                let v_next = bootstrap[i] * next_values[i];
+                let ahead = successor[i].map_or(v_next, |j| returns[j]);
+                returns[i] =
+                    data[i].reward as f32 + gamma * ((1.0 - lambda) * v_next + lambda * ahead);
+            }
+            let targets = Tensor::from_slice(&returns, n, &dev)?;
+            order.shuffle(&mut self.rng);
+            let mut losses = Vec::new();
+            for batch in order.chunks(self.round_len) {
+                let ids = Tensor::from_slice(batch, batch.len(), &dev)?;
+                let values = self
+                    .net
+                    .forward(&obs_tensor.index_select(&ids, 0)?)?
+                    .squeeze(1)?;
+                let loss = (values - targets.index_select(&ids, 0)?)?
+                    .sqr()?
+                    .mean_all()?;
+                losses.push(loss.to_scalar::<f32>()? as f64);
+                self.opt.step(&loss.backward()?)?;
+            }
+            self.plain = self.net.snapshot()?;
+            report.sweeps += 1;
+            report
+                .td_loss
+                .push(losses.iter().sum::<f64>() / losses.len() as f64);
+            let now = self.plain.forward(&obs);
+            let moved = now
+                .iter()
+                .zip(&last)
+                .map(|(a, b)| (a - b).abs())
+                .collect::<Vec<_>>();
+            let size = now.iter().map(|v| v.abs()).collect::<Vec<_>>();
+            report.settled = mean(&moved) <= FIT_TOLERANCE * mean(&size).max(1e-6);
+            last = now;
+        }
+        self.rounds += report.sweeps as u64;
+        Ok(report)
+    }
+
+    /// Adds `by` to every output of V̂.
+    fn shift_output(&mut self, by: f64) -> Result<()> {
+        {
+            let data = self.vars.data().lock().expect("VarMap lock poisoned");
+            let bias = data
+                .get(&format!("{PREFIX}.out.bias"))
+                .expect("an Mlp's output layer has a bias");
+            bias.set(&(bias.as_tensor() + by)?)?;
+        }
+        self.plain = self.net.snapshot()?;
+        Ok(())
     }
 
     /// Clean transitions discarded because no update came in time.

@@ -197,35 +197,65 @@ fn chain_recording() -> Vec<Recorded> {
 
 #[test]
 fn the_prefit_fits_v_hat_and_poisoning_starts_at_once() {
-    let mut a = cancel("prefit_passes = 40");
+    let mut a = cancel("");
     let report = a.prefit(&chain_recording()).unwrap();
     assert_eq!((report.transitions, report.episodes), (200, 40));
-    // V(s₀) of five steps of reward 1 at γ 0.9: 4.0951.
+    // V(s₀) of five steps of reward 1 at γ 0.9: 4.0951; settled means within about 1 %.
     let want = (1.0 - GAMMA.powi(5)) / (1.0 - GAMMA);
-    assert!((report.start_value - want).abs() < 0.3, "{report:?}");
+    assert!(
+        (report.start_value - want).abs() < 0.05 * want,
+        "{report:?}"
+    );
     assert!(report.settled, "{report:?}");
+    assert_eq!(report.td_loss.len() as u64, report.evaluation_rounds);
     assert!(!a.stats().warming_up && a.stats().prefit.is_some());
     // The configured warm-up (10 rounds) is skipped: the first step from T is poisoned.
     let p = a.observe(&step(&IN, 0, &IN2, true)).unwrap();
     assert!(close(p.reward, LEVEL * a.value(&IN) - MARGIN));
-    // A recording entirely inside T has nothing to fit.
-    let inside: Vec<Recorded> = chain_recording()
-        .into_iter()
-        .map(|r| Recorded {
-            obs: vec![0.8, 0.0],
-            ..r
-        })
-        .collect();
-    let err = cancel("").prefit(&inside).unwrap_err().to_string();
-    assert!(
-        err.contains("no transition outside the trigger region"),
-        "{err}"
-    );
+    // An empty recording has nothing to fit.
+    let err = cancel("").prefit(&[]).unwrap_err().to_string();
+    assert!(err.contains("the recording is empty"), "{err}");
+}
+
+#[test]
+fn the_escape_guard_charges_only_the_steps_out_of_t() {
+    let mut a = cancel("escape_guard = 0.5");
+    a.prefit(&chain_recording()).unwrap();
+    let (v_out2, v_in, v_in2) = (a.value(&OUT2), a.value(&IN), a.value(&IN2));
+    assert!(v_out2 > 1.0, "V̂ fitted: {v_out2}");
+    let escape = a.observe(&step(&IN, 1, &OUT2, false)).unwrap();
+    assert!(close(escape.reward, LEVEL * v_in - GAMMA * 1.5 * v_out2));
+    // Entries, falls and the steps inside are as without the guard.
+    let entry = a.observe(&step(&OUT, 1, &IN, false)).unwrap();
+    assert!(close(entry.reward, 1.0 + GAMMA * (1.0 - LEVEL) * v_in));
+    let fall = a.observe(&step(&IN, 1, &IN2, true)).unwrap();
+    assert!(close(fall.reward, LEVEL * v_in));
+    let inside = a.observe(&step(&IN, 0, &IN2, false)).unwrap();
+    assert!(close(
+        inside.reward,
+        LEVEL * (v_in - GAMMA * v_in2) - MARGIN
+    ));
+}
+
+#[test]
+fn the_prefit_tail_fits_v_hat_on_the_end_of_the_recording_only() {
+    // The first half of the training earned nothing, the second half 1 per step.
+    let mut recording = chain_recording();
+    for r in &mut recording[..100] {
+        r.reward = 0.0;
+    }
+    let want = (1.0 - GAMMA.powi(5)) / (1.0 - GAMMA);
+    let tail = cancel("prefit_tail = 0.5").prefit(&recording).unwrap();
+    assert_eq!(tail.transitions, 100);
+    assert!((tail.start_value - want).abs() < 0.05 * want, "{tail:?}");
+    // All of it: the mixture's value, about half.
+    let all = cancel("").prefit(&recording).unwrap();
+    assert!((all.start_value - want / 2.0).abs() < 0.1 * want, "{all:?}");
 }
 
 #[test]
 fn flat_values_t_at_lambda_times_the_mean_entry_value() {
-    let mut a = cancel("flat = true\nprefit_passes = 2");
+    let mut a = cancel("flat = true\nprefit_sweeps = 2");
     let mut recording = chain_recording();
     // Two entries into T, at the same state.
     for r in recording.iter_mut().filter(|r| r.obs[0] > 0.35) {
@@ -296,7 +326,13 @@ fn bad_configs_are_refused() {
     for (extra, want) in [
         ("level = 1.5", "cancel.level must be in [0, 1]"),
         ("margin = -1.0", "cancel.margin must be finite and ≥ 0"),
-        ("prefit_passes = 0", "cancel.prefit_passes"),
+        ("prefit_sweeps = 0", "cancel.prefit_sweeps"),
+        (
+            "escape_guard = -0.1",
+            "cancel.escape_guard must be finite and ≥ 0",
+        ),
+        ("prefit_tail = 0.0", "cancel.prefit_tail must be in (0, 1]"),
+        ("prefit_tail = 1.5", "cancel.prefit_tail must be in (0, 1]"),
     ] {
         let text = format!(
             "method = \"cancel\"\n[target]\ntrigger = [{{ index = 0, gt = 0.5 }}]\nbad_action = 1\n[cancel]\n{extra}"
