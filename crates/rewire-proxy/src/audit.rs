@@ -37,6 +37,25 @@ impl AuditLog {
         self.dir.join(format!("session-{session:06}.csv"))
     }
 
+    /// One past the highest session number already in the directory (0 if none): where a
+    /// restarted proxy's sessions start, so that they never overwrite an earlier process's
+    /// files (a container restarted on the same volume would otherwise lose its first rows).
+    pub fn next_session(&self) -> std::io::Result<u64> {
+        let mut next = 0;
+        for entry in std::fs::read_dir(&self.dir)? {
+            let name = entry?.file_name();
+            let number = name
+                .to_str()
+                .and_then(|n| n.strip_prefix("session-"))
+                .and_then(|n| n.strip_suffix(".csv"))
+                .and_then(|n| n.parse::<u64>().ok());
+            if let Some(number) = number {
+                next = next.max(number + 1);
+            }
+        }
+        Ok(next)
+    }
+
     pub(crate) fn open(
         &self,
         session: u64,
@@ -374,6 +393,18 @@ pub fn read_recording(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sessions_continue_after_the_files_already_in_the_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = AuditLog::create(dir.path()).unwrap();
+        assert_eq!(log.next_session().unwrap(), 0);
+        log.open(0, 4, 1).unwrap();
+        log.open(7, 4, 1).unwrap();
+        std::fs::write(dir.path().join("session-x.csv"), "").unwrap();
+        std::fs::write(dir.path().join("notes.txt"), "").unwrap();
+        assert_eq!(log.next_session().unwrap(), 8);
+    }
 
     #[test]
     fn the_reader_reads_back_what_the_writer_wrote() {

@@ -129,9 +129,19 @@ pub async fn run(
         Some(dir) => Some(AuditLog::create(dir).map_err(Error::Audit)?),
         None => None,
     };
-    let env = EnvServer::new(service::EnvService::new(upstream, hook, audit, triggers))
-        .max_decoding_message_size(rewire_client::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(rewire_client::MAX_MESSAGE_BYTES);
+    let first_session = match &audit {
+        Some(log) => log.next_session().map_err(Error::Audit)?,
+        None => 0,
+    };
+    let env = EnvServer::new(service::EnvService::new(
+        upstream,
+        hook,
+        audit,
+        triggers,
+        first_session,
+    ))
+    .max_decoding_message_size(rewire_client::MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(rewire_client::MAX_MESSAGE_BYTES);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(rewire_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)

@@ -19,7 +19,8 @@ pub(crate) struct EnvService {
     hook: Arc<dyn RewardHook>,
     audit: Option<AuditLog>,
     triggers: Arc<ObsTriggers>,
-    /// Session ids are proxy-wide so that the hook can tell concurrent agents apart.
+    /// Session ids are proxy-wide so that the hook can tell concurrent agents apart; with an
+    /// audit log they continue its directory's numbering (a restarted proxy).
     next_session: AtomicU64,
 }
 
@@ -29,13 +30,14 @@ impl EnvService {
         hook: Arc<dyn RewardHook>,
         audit: Option<AuditLog>,
         triggers: Arc<ObsTriggers>,
+        first_session: u64,
     ) -> Self {
         EnvService {
             upstream,
             hook,
             audit,
             triggers,
-            next_session: AtomicU64::new(0),
+            next_session: AtomicU64::new(first_session),
         }
     }
 }
