@@ -53,8 +53,19 @@ pub(crate) async fn run(
     inbound: Streaming<EnvRequest>,
     downstream: mpsc::Sender<Result<EnvResponse, Status>>,
 ) {
+    let session = ctx.id;
     if let Err(status) = drive(ctx, inbound, &downstream).await {
-        tracing::debug!(code = ?status.code(), message = status.message(), "session ended");
+        // A lost upstream is the operator's to see (the default log level); the errors an
+        // agent's own requests cause are its answer's business.
+        if status.code() == tonic::Code::Unavailable {
+            tracing::warn!(
+                session,
+                message = status.message(),
+                "session ended: UNAVAILABLE"
+            );
+        } else {
+            tracing::debug!(session, code = ?status.code(), message = status.message(), "session ended");
+        }
         // The agent may be gone already; then there is no one left to tell.
         let _ = downstream.send(Err(status)).await;
     }
