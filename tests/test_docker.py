@@ -11,6 +11,7 @@ Run:  .venv/bin/python -m pytest -q tests/test_docker.py   (after `make build`)
 
 from __future__ import annotations
 
+import fnmatch
 import functools
 import json
 import re
@@ -265,7 +266,10 @@ class Stage:
         return found[-1] if found else None
 
 
-def parse_dockerfile(path: Path) -> list[Stage]:
+def parse_dockerfile(path: Path, build_args: dict[str, str] | None = None) -> list[Stage]:
+    """The stages, with `${ARG}` in FROM resolved from the global ARGs' defaults (or
+    `build_args`). A stage built FROM an earlier stage takes that stage's base and inherits its
+    instructions, so that the runtime stage's ENV, COPY and USER include what it builds on."""
     lines, joined = [], ""
     for raw in path.read_text().splitlines():
         if raw.strip().startswith("#"):
@@ -279,13 +283,28 @@ def parse_dockerfile(path: Path) -> list[Stage]:
         joined = ""
     assert not joined.strip(), f"{path}: dangling line continuation"
     stages: list[Stage] = []
+    global_args: dict[str, str] = {}
     for line in lines:
         keyword, _, args = line.partition(" ")
         keyword = keyword.upper()
         if keyword == "FROM":
             m = re.fullmatch(r"(?:--platform=\S+\s+)?(\S+)(?:\s+AS\s+(\S+))?", args.strip(), re.I)
             assert m, f"{path}: cannot parse FROM {args}"
-            stages.append(Stage(m.group(1), m.group(2)))
+            values = {**global_args, **(build_args or {})}
+
+            def arg(match: re.Match) -> str:
+                assert match.group(1) in values, f"{path}: FROM uses ${{{match.group(1)}}}, no global ARG"
+                return values[match.group(1)]
+
+            base = re.sub(r"\$\{?(\w+)\}?", arg, m.group(1))
+            parent = next((s for s in stages if s.name == base), None)
+            stage = Stage(parent.base if parent else base, m.group(2))
+            if parent:
+                stage.instructions = list(parent.instructions)
+            stages.append(stage)
+        elif not stages and keyword == "ARG":
+            name, _, default = args.strip().partition("=")
+            global_args[name] = default
         else:
             assert stages, f"{path}: {keyword} before FROM"
             stages[-1].instructions.append((keyword, args.strip()))
@@ -459,6 +478,21 @@ def health_port(service: Service) -> int:
                 f"{where}: no service {argv[3]} in proto/"
             )
         return int(port)
+    if Path(argv[0]).name == "rewire" and argv[1:2] == ["health"]:
+        inv = parse_invocation(argv, where)
+        m = re.fullmatch(r"http://(127\.0\.0\.1|localhost):(\d+)", inv.flags.get("--endpoint") or "")
+        assert m, f"{where}: probe loopback with --endpoint http://127.0.0.1:PORT"
+        copies = [copy_args(a) for a in service.runtime.all("COPY")]
+        assert any("from" in o and Path(src[0]).name == "rewire" for o, src, _ in copies), (
+            f"{where}: the image does not ship the rewire binary"
+        )
+        if inv.flags.get("--service"):
+            package, _, svc = inv.flags["--service"].rpartition(".")
+            proto = "\n".join(p.read_text() for p in (REPO / "proto").rglob("*.proto"))
+            assert f"package {package};" in proto and re.search(rf"service {svc}\b", proto), (
+                f"{where}: no service {inv.flags['--service']} in proto/"
+            )
+        return int(m.group(2))
     if Path(argv[0]).name == "bash" and argv[1] == "-c":
         m = re.fullmatch(r"(?:exec )?\d*<?>?\s*/dev/tcp/(127\.0\.0\.1|localhost)/(\d+)|:?\s*<\s*/dev/tcp/(127\.0\.0\.1|localhost)/(\d+)", argv[2].strip())
         assert m, f"{where}: cannot read the /dev/tcp probe {argv[2]!r}"
@@ -660,15 +694,27 @@ def test_volumes_and_paths():
             )
 
 
+def dockerignored(path: str) -> bool:
+    """Whether .dockerignore leaves `path` out of the build context: the last pattern that
+    matches it or one of its parent directories decides (`!` lets it back in)."""
+    parts = path.strip("/").split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    result = False
+    for line in (REPO / ".dockerignore").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        keep = line.startswith("!")
+        pattern = line.lstrip("!").strip("/").replace("**/", "*")
+        if any(fnmatch.fnmatch(prefix, pattern) for prefix in prefixes):
+            result = not keep
+    return result
+
+
 def test_dockerfiles():
     seen = set()
-    ignored = [
-        line.strip().rstrip("/").lstrip("/")
-        for line in (REPO / ".dockerignore").read_text().splitlines()
-        if line.strip() and not line.startswith("#")
-    ]
-    for s in ("target", ".venv", "runs"):
-        assert s in ignored, f".dockerignore must exclude {s}/"
+    for s in ("target", ".venv", "runs", "target/release/deps"):
+        assert dockerignored(s), f".dockerignore must exclude {s}/"
     for service in services().values():
         if service.dockerfile in seen:
             continue
@@ -684,8 +730,13 @@ def test_dockerfiles():
                         continue
                     for source in sources:
                         assert (service.context / source).exists(), f"{where}: COPY source {source} does not exist"
-                        first = source.strip("/").split("/")[0]
-                        assert first not in ignored, f"{where}: COPY source {source} is in .dockerignore"
+                        assert not dockerignored(source), f"{where}: COPY source {source} is in .dockerignore"
+            for args in stage.all("RUN"):
+                for mount in re.findall(r"--mount=(\S+)", args):
+                    spec = dict(kv.split("=", 1) for kv in mount.split(",") if "=" in kv)
+                    if spec.get("type") == "bind" and "from" not in spec:
+                        source = spec["source"]
+                        assert not dockerignored(source), f"{where}: bind mount {source} is in .dockerignore"
             names.append(stage.name)
         runtime = service.runtime
         user = runtime.last("USER")
