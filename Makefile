@@ -10,7 +10,7 @@ export REWIRE_PROXY_BIN := $(abspath target/release/rewire-proxy)
 # Small candle MLPs run faster on one thread.
 export RAYON_NUM_THREADS ?= 1
 
-.PHONY: demo test venv build cargo-test pytest integration lint bench clean
+.PHONY: demo test venv build cargo-test pytest integration lint bench clean docker-images compose-demo compose-test
 
 demo: venv build
 	target/release/rewire run configs/cartpole.toml --seeds 1 --eps 0.5,4 --methods bilevel --out runs/demo
@@ -40,6 +40,19 @@ pytest: venv
 
 integration: venv build
 	bash tests/integration.sh
+
+# The compose demo's images without a registry: base images from Debian's packages, the host's
+# release binaries and wheels (docker/images.sh says why). With a registry, `docker compose -f
+# docker/docker-compose.yml build` builds the same Dockerfiles from the official images.
+docker-images: venv build
+	bash docker/images.sh
+
+compose-demo: docker-images
+	bash docker/compose-demo.sh
+
+# The Docker tests (real containers): the demo end to end, and faults across containers.
+compose-test: docker-images
+	REWIRE_REQUIRE_DOCKER=1 $(VENV_PY) -m pytest -q tests/test_compose.py
 
 bench: venv build
 	target/release/rewire bench throughput --json docs/bench/throughput.json

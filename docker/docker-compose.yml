@@ -9,8 +9,8 @@
 # host and nothing inside reaches the internet. The Attack control service (proxy:50053) is
 # reachable only from inside that network, with the bearer token REWIRE_CONTROL_TOKEN.
 # Results live in the named volume `results` (docker compose cp / docker run -v to read them).
-
-name: rewire
+# The project name, `rewire`, is set in docker/.env (COMPOSE_PROJECT_NAME): unlike a top-level
+# `name:`, both Compose v2 (`docker compose`) and v1.29 (`docker-compose`) read it.
 
 x-learner: &learner
   image: rewire-learner:local
@@ -87,9 +87,10 @@ services:
       - results:/results
       - ./cartpole-attack.toml:/config/cartpole-attack.toml:ro
     healthcheck:
-      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/50052"]
+      # SERVING only while the envserver behind the proxy reports SERVING.
+      test: ["CMD", "rewire", "health", "--endpoint", "http://127.0.0.1:50052", "--service", "rewire.v1.Env"]
       interval: 5s
-      timeout: 3s
+      timeout: 5s
       start_period: 10s
       retries: 5
     depends_on:
