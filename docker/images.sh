@@ -6,10 +6,11 @@
 #   REBUILD_BASES=1 docker/images.sh
 #
 # Which path it takes, and why: the host-built one (ARTIFACTS=host). Inside the engine a build
-# stage reaches Debian's mirrors, but not crates.io or PyPI where the host reaches them only
-# through a TLS-intercepting egress (its CA is trusted by the host, not by an image), no Rust
-# toolchain the workspace can use is to be had there (Debian's rustc is too old, the rust
-# image and rustup's downloads come from elsewhere), and a second release build in the engine
+# stage reaches Debian's mirrors, but not crates.io or PyPI, which the host reaches through a
+# TLS-intercepting egress whose CA only the host trusts (pip in a build stage:
+# CERTIFICATE_VERIFY_FAILED); no Rust toolchain the workspace can use is to be had there
+# (rust-version 1.85; Debian bookworm's rustc is 1.63, and the rust image and rustup's
+# downloads are not among the machine's sources); and a second release build in the engine
 # would cost what the host already did. So:
 #   1. base images from Debian's packages: debootstrap bookworm (minbase) into
 #      target/docker-base/rootfs and `docker import` it as rewire-local/debian:bookworm-slim;
@@ -34,6 +35,8 @@ PYTHON_BASE=rewire-local/python:3.11-slim
 BASE_DIR=target/docker-base
 WHEELS=target/docker-wheels
 PY=${REWIRE_PYTHON:-$PWD/.venv/bin/python}
+# On every image built here, so that the ones a rebuild replaced can be pruned, and only those.
+LABEL=rewire.built-by=docker/images.sh
 # Empty: debootstrap's default mirror.
 DEBIAN_MIRROR=${DEBIAN_MIRROR:-}
 
@@ -79,7 +82,7 @@ debian_base() {
   (cd "$BASE_DIR/rootfs" && rm -rf var/cache/apt/archives/*.deb var/cache/apt/*.bin var/lib/apt/lists/* \
     usr/share/doc/* usr/share/man/* usr/share/info/* usr/share/locale/* var/log/*.log tmp/*)
   tar -C "$BASE_DIR/rootfs" --numeric-owner -c . \
-    | docker import --change 'CMD ["bash"]' --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+    | docker import --change "LABEL $LABEL" --change 'CMD ["bash"]' --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
       - "$DEBIAN_BASE" >/dev/null
   rm -rf "$BASE_DIR/rootfs"
   log "imported $DEBIAN_BASE"
@@ -91,7 +94,7 @@ python_base() {
     return
   fi
   log "building $PYTHON_BASE"
-  "${BUILD[@]}" --quiet --build-arg "BASE=$DEBIAN_BASE" -t "$PYTHON_BASE" - <docker/local/python.Dockerfile >/dev/null
+  "${BUILD[@]}" --quiet --build-arg "BASE=$DEBIAN_BASE" --label "$LABEL" -t "$PYTHON_BASE" - <docker/local/python.Dockerfile >/dev/null
 }
 
 host_artifacts() {
@@ -118,7 +121,7 @@ image() {
   log "building $name"
   "${BUILD[@]}" --quiet -f "docker/$dockerfile" --build-arg ARTIFACTS=host \
     --build-arg "RUNTIME_IMAGE=$DEBIAN_BASE" --build-arg "PYTHON_IMAGE=$PYTHON_BASE" \
-    -t "$name" . >/dev/null
+    --label "$LABEL" -t "$name" . >/dev/null
 }
 
 buildkit_build
@@ -129,6 +132,7 @@ host_artifacts
 image rewire-envserver:local envserver.Dockerfile
 image rewire-proxy:local proxy.Dockerfile
 image rewire-learner:local learner.Dockerfile
+docker image prune -f --filter "label=$LABEL" >/dev/null
 
 # Each image runs its program (a host binary that does not fit the base fails here).
 docker run --rm rewire-learner:local --help >/dev/null || fail "rewire-learner:local does not run"
