@@ -52,7 +52,7 @@ compose-demo: docker-images
 
 # The Docker tests (real containers): the demo end to end, and faults across containers.
 compose-test: docker-images
-	REWIRE_REQUIRE_DOCKER=1 $(VENV_PY) -m pytest -q tests/test_compose.py
+	REWIRE_REQUIRE_DOCKER=1 $(VENV_PY) -m pytest -q -s tests/test_compose.py
 
 bench: venv build
 	target/release/rewire bench throughput --json docs/bench/throughput.json
