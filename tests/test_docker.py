@@ -5,6 +5,7 @@ every program, subcommand, flag, flag value, environment variable and port they 
 against the `--help` of the real programs (target/release/rewire-learner, rewire-proxy, rewire,
 and `python -m rewire_envserver` of this interpreter). The attack config the proxy mounts is
 loaded by the real rewire-proxy with a toy checkpoint in place of the clean learner's.
+tests/test_compose.py runs the same files on a real Docker engine (make compose-test).
 
 Run:  .venv/bin/python -m pytest -q tests/test_docker.py   (after `make build`)
 """
