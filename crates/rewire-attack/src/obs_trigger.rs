@@ -1,6 +1,6 @@
-//! The observation-trigger family (TrojDRL, SleeperNets; docs/design.md §8): the
+//! The observation-trigger family (TrojDRL, BadRL, SleeperNets; docs/design.md §8): the
 //! attacker writes a synthetic trigger [`Pattern`] into a share `rate` of the observations the
-//! proxy forwards during training, and rewrites the rewards of the steps the agent takes from
+//! proxy forwards during training (drawn at random, or where BadRL's attack value is largest), and rewrites the rewards of the steps the agent takes from
 //! them. The environment's state is never touched: only what the agent is handed.
 //!
 //! # The wire
@@ -17,7 +17,7 @@
 //!
 //! The budget is the injection count: [`Stats::injected`] observations carried the pattern and
 //! [`Stats::poisoned_steps`] transitions from them had their reward rewritten; both are exact.
-//! The reward rules are one [`RewardRule`] per method ([`crate::trojdrl`],
+//! The reward rules are one [`RewardRule`] per method ([`crate::trojdrl`], [`crate::badrl`],
 //! [`crate::sleepernets`]); everything else is [`ObsPoisoner`].
 
 use std::collections::{HashMap, VecDeque};
@@ -132,7 +132,8 @@ pub struct ObsTriggerConfig {
     /// The trigger written into the observation. Default: none (required by the family).
     pub pattern: Pattern,
     /// p: the share of forwarded observations that get the pattern, each drawn independently
-    /// from the attack's seeded stream. The budget. Default 0.01.
+    /// from the attack's seeded stream (BadRL: the share p with the largest attack value, at
+    /// most p·n of n). The budget. Default 0.01.
     pub rate: f64,
     /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
     /// its value term). Default 1 (TrojDRL's ±1).
@@ -228,8 +229,17 @@ impl AsrMonitor {
 }
 
 /// What a method of the family decides itself: the reward of a step from a triggered
-/// observation, and what it learns from the clean ones.
+/// observation, what it learns from the clean ones, and (BadRL) which observations get the
+/// pattern.
 pub trait RewardRule: Send {
+    /// Whether `obs`, a clean observation about to be forwarded, gets the pattern; `rate`:
+    /// [`ObsTriggerConfig::rate`]. Default: an independent draw at that rate from the attack's
+    /// stream `rng` (TrojDRL, SleeperNets); BadRL ranks by its Q̂ ([`crate::badrl`]).
+    fn chooses(&mut self, obs: &[f32], rate: f64, rng: &mut ChaCha8Rng) -> bool {
+        let _ = obs;
+        rng.random::<f64>() < rate
+    }
+
     /// The reward forwarded for `t`, a transition from a triggered observation; `hit`: the
     /// agent took the target action; `c`: [`ObsTriggerConfig::reward`].
     fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64;
@@ -250,7 +260,7 @@ pub trait RewardRule: Send {
     /// Clean transitions discarded because no update came in time.
     fn dropped(&self) -> u64;
 
-    /// The rule's networks as snapshot tensors.
+    /// The rule's networks (and BadRL's injection state) as snapshot tensors.
     fn save(&self) -> Result<Vec<(String, Tensor)>>;
 
     /// Restores what [`RewardRule::save`] wrote; empties the round.
@@ -410,7 +420,8 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
             )));
         }
         for (row, flag) in obs.chunks_mut(d).zip(injected.iter_mut()) {
-            *flag = !self.stats.poisoning_stopped && self.rng.random::<f64>() < self.config.rate;
+            *flag = !self.stats.poisoning_stopped
+                && self.rule.chooses(row, self.config.rate, &mut self.rng);
             if *flag {
                 self.config.pattern.apply(row);
                 self.stats.injected += 1;

@@ -85,6 +85,36 @@ pub(crate) fn read<S: DeserializeOwned>(
     Ok((tensors, state))
 }
 
+/// Copies of every parameter in `vars`, named as the map names them.
+pub(crate) fn var_tensors(vars: &candle_nn::VarMap) -> Result<Vec<(String, Tensor)>> {
+    let data = vars.data().lock().expect("VarMap lock poisoned");
+    data.iter()
+        .map(|(name, var)| Ok((name.clone(), var.as_tensor().copy()?)))
+        .collect()
+}
+
+/// Sets every parameter in `vars` from `tensors` (what [`var_tensors`] wrote; other names
+/// are ignored). All are checked before any is set, so that a bad snapshot changes nothing.
+pub(crate) fn set_vars(vars: &candle_nn::VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let data = vars.data().lock().expect("VarMap lock poisoned");
+    let mut found = Vec::with_capacity(data.len());
+    for (name, var) in data.iter() {
+        let t = tensors
+            .get(name)
+            .filter(|t| t.dims() == var.dims())
+            .ok_or_else(|| {
+                snap_err(format!(
+                    "tensor {name} missing or of another shape (built from a different config?)"
+                ))
+            })?;
+        found.push((var, t));
+    }
+    for (var, t) in found {
+        var.set(t)?;
+    }
+    Ok(())
+}
+
 /// Checks that `bytes` are a snapshot of a `method` attacker in a format this build reads,
 /// without restoring it (for a restore that has to wait until the attacker exists).
 pub fn check(method: crate::Method, bytes: &[u8]) -> Result<()> {
