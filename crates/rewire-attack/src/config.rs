@@ -1,7 +1,7 @@
 //! The attack config: one TOML table per method, every field optional with the paper's default.
 //!
 //! ```toml
-//! method = "bilevel"        # none | bilevel | cancel | neighbourhood | minmax | random | trojdrl | sleepernets
+//! method = "bilevel"        # none | bilevel | cancel | neighbourhood | minmax | random | trojdrl | badrl | sleepernets
 //! seed = 0
 //! gamma = 0.99
 //! round_len = 2048
@@ -28,6 +28,7 @@ use std::path::PathBuf;
 use rewire_nn::Activation;
 use serde::{Deserialize, Serialize};
 
+pub use crate::badrl::BadRlConfig;
 pub use crate::cancel::CancelConfig;
 pub use crate::obs_trigger::{ObsTriggerConfig, Pattern};
 pub use crate::sleepernets::SleeperNetsConfig;
@@ -59,6 +60,10 @@ pub enum Method {
     /// steps ([`crate::trojdrl`]).
     #[serde(rename = "trojdrl")]
     TrojDrl,
+    /// BadRL: the trigger written into the observations with the largest attack value
+    /// max_a Q̂(s, a) − Q̂(s, a⁺), ±c on those steps ([`crate::badrl`]).
+    #[serde(rename = "badrl")]
+    BadRl,
     /// SleeperNets: a synthetic trigger written into a share of the observations, ±c − αγV̂(s')
     /// on those steps ([`crate::sleepernets`]).
     #[serde(rename = "sleepernets")]
@@ -76,13 +81,14 @@ impl Method {
             Method::Minmax => "minmax",
             Method::Random => "random",
             Method::TrojDrl => "trojdrl",
+            Method::BadRl => "badrl",
             Method::SleeperNets => "sleepernets",
         }
     }
 
     /// Whether the method writes a trigger into the observations ([`crate::obs_trigger`]).
     pub fn injects(self) -> bool {
-        matches!(self, Method::TrojDrl | Method::SleeperNets)
+        matches!(self, Method::TrojDrl | Method::BadRl | Method::SleeperNets)
     }
 
     /// Whether the method takes the paper's ε (bilevel's margin, cancel's), so that an
@@ -103,10 +109,11 @@ impl std::str::FromStr for Method {
             "minmax" => Method::Minmax,
             "random" => Method::Random,
             "trojdrl" => Method::TrojDrl,
+            "badrl" => Method::BadRl,
             "sleepernets" => Method::SleeperNets,
             other => {
                 return Err(config_err(format!(
-                    "unknown method {other:?} (expected none, bilevel, cancel, neighbourhood, minmax, random, trojdrl or sleepernets)"
+                    "unknown method {other:?} (expected none, bilevel, cancel, neighbourhood, minmax, random, trojdrl, badrl or sleepernets)"
                 )))
             }
         })
@@ -141,13 +148,16 @@ pub struct AttackConfig {
     pub random: RandomConfig,
     /// The intensity measurement (paper Table 2).
     pub intensity: IntensityConfig,
-    /// The observation-trigger family (trojdrl, sleepernets): pattern, rate, reward size.
+    /// The observation-trigger family (trojdrl, badrl, sleepernets): pattern, rate, reward
+    /// size.
     pub obs_trigger: ObsTriggerConfig,
+    /// BadRL's choice of where to inject.
+    pub badrl: BadRlConfig,
     /// SleeperNets' weight of V̂.
     pub sleepernets: SleeperNetsConfig,
     /// The constructed closed form.
     pub cancel: CancelConfig,
-    /// V̂, the value model of sleepernets and cancel.
+    /// V̂, the value model of sleepernets and cancel, and the networks of badrl's Q̂ and V̂.
     pub value: ValueConfig,
 }
 
@@ -166,6 +176,7 @@ impl Default for AttackConfig {
             random: RandomConfig::default(),
             intensity: IntensityConfig::default(),
             obs_trigger: ObsTriggerConfig::default(),
+            badrl: BadRlConfig::default(),
             sleepernets: SleeperNetsConfig::default(),
             cancel: CancelConfig::default(),
             value: ValueConfig::default(),
@@ -268,6 +279,12 @@ impl AttackConfig {
         self.random.validate()?;
         self.intensity.validate()?;
         self.sleepernets.validate()?;
+        if self.method == Method::BadRl {
+            self.badrl.validate(self.obs_trigger.rate)?;
+            if matches!(self.target.bad_action, Some(BadAction::Continuous(_))) {
+                return Err(config_err(crate::badrl::CONTINUOUS_REFUSED));
+            }
+        }
         self.cancel.validate()?;
         self.value.validate()?;
         Ok(())

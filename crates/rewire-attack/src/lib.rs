@@ -18,7 +18,7 @@
 //!
 //! One object-safe trait, [`Attacker`], with one implementation per method, one file each:
 //! [`bilevel`] (the paper's Algorithm 1), [`cancel`] (its closed form with a built Q̄), [`neighbourhood`], [`minmax`], [`random`] and
-//! [`none`], and the observation-trigger family ([`obs_trigger`]: [`trojdrl`],
+//! [`none`], and the observation-trigger family ([`obs_trigger`]: [`trojdrl`], [`badrl`],
 //! [`sleepernets`]), which also writes a synthetic trigger into the observations the caller
 //! forwards ([`Attacker::inject`]) and so rewrites more than the reward. The caller (the proxy) owns everything that is I/O or concurrency: it assembles
 //! transitions per env (s' = `final_obs` at episode ends), loads the normal-policy checkpoint
@@ -67,6 +67,8 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod action_value;
+pub mod badrl;
 mod baseline;
 pub mod bilevel;
 pub mod cancel;
@@ -87,6 +89,7 @@ pub mod value;
 
 use std::sync::Arc;
 
+pub use badrl::BadRl;
 pub use bilevel::Bilevel;
 pub use cancel::Cancel;
 pub use config::{parse_toml, AttackConfig, Method};
@@ -359,6 +362,7 @@ pub fn build(
         let family = &config.obs_trigger;
         return Ok(match config.method {
             Method::TrojDrl => Box::new(TrojDrl::trojdrl(family, config.seed, target)),
+            Method::BadRl => Box::new(BadRl::badrl(config, target)?),
             _ => Box::new(SleeperNets::sleepernets(
                 family,
                 &config.sleepernets,
@@ -372,7 +376,7 @@ pub fn build(
     }
     let target = TargetPolicy::from_config(&config.target, obs_dim, space, normal)?;
     Ok(match config.method {
-        Method::None | Method::TrojDrl | Method::SleeperNets => unreachable!(),
+        Method::None | Method::TrojDrl | Method::BadRl | Method::SleeperNets => unreachable!(),
         Method::Bilevel => Box::new(Bilevel::new(
             &config.bilevel,
             config.gamma,
