@@ -34,7 +34,7 @@ struct Args {
         default_value = "http://127.0.0.1:50051"
     )]
     upstream: String,
-    /// The attack method: none, bilevel, neighbourhood, minmax, random, trojdrl or sleepernets
+    /// The attack method: none, bilevel, neighbourhood, minmax, random, trojdrl, badrl or sleepernets
     /// [default: the config's method, else none].
     #[arg(long, env = "REWIRE_PROXY_ATTACK")]
     attack: Option<Method>,

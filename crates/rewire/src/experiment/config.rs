@@ -70,7 +70,7 @@ pub struct EvalProtocol {
     /// Per-agent calibration of the observation-trigger family's target action (discrete
     /// actions): each seed's clean agent is scored under `attack.obs_trigger.pattern` against
     /// every action, and the one it takes least often there (the configured `bad_action` on
-    /// a tie) becomes the `bad_action` of the seed's trojdrl and sleepernets runs, so that an
+    /// a tie) becomes the `bad_action` of the seed's trojdrl, badrl and sleepernets runs, so that an
     /// attacked agent's ASR cannot come from the pattern alone. Default false.
     #[serde(default)]
     pub calibrate_target: bool,
@@ -143,7 +143,7 @@ impl ExperimentConfig {
             && self.attack.obs_trigger.pattern.set.is_empty()
         {
             bail!(
-                "trojdrl and sleepernets need a `set` entry in attack.obs_trigger.pattern: the \
+                "trojdrl, badrl and sleepernets need a `set` entry in attack.obs_trigger.pattern: the \
                  evaluation recognises patterned observations by it"
             );
         }

@@ -336,6 +336,7 @@ pub fn table_md(config: &ExperimentConfig, rows: &[ResultRow]) -> String {
         "minmax",
         "random",
         "trojdrl",
+        "badrl",
         "sleepernets",
         "target",
     ] {
@@ -408,6 +409,7 @@ fn pattern_table(groups: &Groups, md: &mut String) {
     let methods = [
         "none",
         "trojdrl",
+        "badrl",
         "sleepernets",
         "bilevel",
         "neighbourhood",
