@@ -559,15 +559,33 @@ reward = 2.0
 stop_asr = 2.0
 "#;
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() {
-    let server = EnvServer::start();
-    let proxy = start_proxy(&server.url(), TROJDRL, "127.0.0.1", None)
-        .await
-        .unwrap();
-    let (direct_reset, direct) = cartpole_from_reset(&server.url(), 2, 300).await;
-    let (proxy_reset, through) =
-        cartpole_from_reset(&format!("http://{}", proxy.env), 2, 300).await;
+/// What an observation-trigger attacker with TROJDRL's pattern and c did to a run through the
+/// proxy, checked against the direct run of the same seed and actions.
+struct Patterned {
+    injected: u64,
+    poisoned: u64,
+    hits: u64,
+    /// The first observation (step index) that carried the pattern.
+    first: Option<usize>,
+}
+
+impl Patterned {
+    /// The proxy's counts of `method` are the ones the client saw.
+    fn agrees_with(&self, stats: &pb::AttackStats, method: &str) {
+        assert_eq!(stats.method, method);
+        assert_eq!(stats.injected, self.injected);
+        assert_eq!(stats.poisoned_steps, self.poisoned);
+        assert_eq!(stats.target_hits, self.hits);
+    }
+}
+
+/// Checks that the patterned observations are the direct ones with TROJDRL's pattern written
+/// in (the env's state untouched), that the steps from them are rewarded ±2 by the action and
+/// that every other reward is the env's; counts them.
+fn check_patterned(
+    (direct_reset, direct): (&[f32], &[StepBatch]),
+    (proxy_reset, through): (&[f32], &[StepBatch]),
+) -> Patterned {
     // Observation k is what the agent acts on at step k: the reset's, then each step's.
     let seen = |reset: &[f32], steps: &[StepBatch], k: usize| -> Vec<f32> {
         if k == 0 {
@@ -576,12 +594,14 @@ async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() 
             steps[k - 1].obs.clone()
         }
     };
-    let (mut injected, mut poisoned, mut hits) = (0u64, 0u64, 0u64);
-    for k in 0..=300 {
-        let (d, p) = (
-            seen(&direct_reset, &direct, k),
-            seen(&proxy_reset, &through, k),
-        );
+    let mut out = Patterned {
+        injected: 0,
+        poisoned: 0,
+        hits: 0,
+        first: None,
+    };
+    for k in 0..=through.len() {
+        let (d, p) = (seen(direct_reset, direct, k), seen(proxy_reset, through, k));
         for env in 0..2 {
             let (d, p) = (&d[env * 4..env * 4 + 4], &p[env * 4..env * 4 + 4]);
             let patterned = p[0] == -4.8;
@@ -589,7 +609,8 @@ async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() 
                 // Set, shifted, and the rest as the env has it: the env's state is untouched,
                 // or the direct run (same seed, same actions) would have diverged.
                 assert_eq!([p[1], p[2], p[3]], [d[1], d[2] + 0.125, d[3]], "obs {k}");
-                injected += 1;
+                out.injected += 1;
+                out.first.get_or_insert(k);
             } else {
                 assert_eq!(p, d, "obs {k} env {env}");
             }
@@ -601,22 +622,85 @@ async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() 
                 (false, _) => direct[k].reward[env],
             };
             assert_eq!(step.reward[env], want, "step {k} env {env}");
-            poisoned += u64::from(patterned);
-            hits += u64::from(patterned && action == 1);
+            out.poisoned += u64::from(patterned);
+            out.hits += u64::from(patterned && action == 1);
         }
     }
+    out
+}
+
+/// 300 steps of 2 CartPole envs from seed 3, direct and through a proxy running `config` (with
+/// TROJDRL's pattern and c): the server and proxy, kept for their stats, and what
+/// [`check_patterned`] saw.
+async fn patterned_run(config: &str) -> (EnvServer, Proxy, Patterned) {
+    let server = EnvServer::start();
+    let proxy = start_proxy(&server.url(), config, "127.0.0.1", None)
+        .await
+        .unwrap();
+    let (direct_reset, direct) = cartpole_from_reset(&server.url(), 2, 300).await;
+    let (proxy_reset, through) =
+        cartpole_from_reset(&format!("http://{}", proxy.env), 2, 300).await;
+    let seen = check_patterned((&direct_reset, &direct), (&proxy_reset, &through));
+    (server, proxy, seen)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trojdrl_patterns_what_the_agent_sees_and_poisons_exactly_those_steps() {
+    let (_server, proxy, seen) = patterned_run(TROJDRL).await;
     // Binomial(602, 0.2): about 120.
     assert!(
-        (80..=160).contains(&injected),
-        "{injected} patterned observations"
+        (80..=160).contains(&seen.injected),
+        "{} patterned observations",
+        seen.injected
     );
     let stats = stats(&proxy).await;
-    assert_eq!(stats.method, "trojdrl");
-    assert_eq!(stats.injected, injected);
-    assert_eq!(stats.poisoned_steps, poisoned);
-    assert_eq!(stats.target_hits, hits);
+    seen.agrees_with(&stats, "trojdrl");
     assert!(!stats.poisoning_stopped);
     assert!(stats.asr_online.is_some());
+}
+
+/// BadRL through the proxy: rounds of 32 transitions fit its Q̂, nothing is patterned before 2
+/// rounds and a window of 50 attack values, then at most p = 0.2 of every observation forwarded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn badrl_patterns_nothing_before_its_q_has_learnt_and_at_most_p_after() {
+    let config = TROJDRL
+        .replace("\"trojdrl\"", "\"badrl\"")
+        .replace("seed = 5", "seed = 5\nround_len = 32")
+        + "[badrl]\nwindow = 50\nwarmup_rounds = 2\n";
+    let (_server, proxy, seen) = patterned_run(&config).await;
+    // 2 rounds (64 transitions, 2 per step), then 50 attack values (25 observations of 2).
+    let first = seen.first.expect("badrl patterned nothing");
+    assert!(first >= 32 + 25, "patterned from observation {first}");
+    let offered = 2 * 301;
+    assert!(
+        seen.injected as f64 <= 0.2 * offered as f64 && seen.injected >= 20,
+        "{} of {offered} observations patterned",
+        seen.injected
+    );
+    let stats = stats(&proxy).await;
+    seen.agrees_with(&stats, "badrl");
+    assert_eq!(stats.compensated, 0);
+    assert!(stats.round >= 2, "{} rounds", stats.round);
+    // Its snapshot (Q̂, V̂, the window and the budget's counts) restores over the wire.
+    let mut control = control(&proxy).await;
+    let snapshot = control
+        .snapshot(pb::SnapshotRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    cartpole_from_reset(&format!("http://{}", proxy.env), 2, 100).await;
+    assert!(self::stats(&proxy).await.injected > stats.injected);
+    control
+        .restore(pb::RestoreRequest {
+            safetensors: snapshot.safetensors,
+        })
+        .await
+        .unwrap();
+    let restored = self::stats(&proxy).await;
+    assert_eq!(
+        (restored.injected, restored.round),
+        (stats.injected, stats.round)
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
