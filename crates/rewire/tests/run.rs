@@ -181,10 +181,10 @@ fn run_writes_results_table_and_plots_and_resumes() {
 
 /// The observation-trigger family with per-agent target calibration: the clean agent is scored
 /// under the pattern against both actions, the one it takes less often becomes the
-/// sleepernets run's target action, and the pattern evaluation holds the pattern for
-/// `pattern_hold_steps` observations.
+/// sleepernets and badrl runs' target action, and the pattern evaluation holds the pattern for
+/// `pattern_hold_steps` observations. BadRL injects after its warm-up, within p.
 #[test]
-fn sleepernets_targets_the_action_its_seeds_clean_agent_avoids_under_the_pattern() {
+fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_pattern() {
     let tmp = std::env::temp_dir().join(format!("rewire-run-target-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).unwrap();
@@ -200,6 +200,14 @@ fn sleepernets_targets_the_action_its_seeds_clean_agent_avoids_under_the_pattern
         .replace(
             "episodes = 20",
             "episodes = 3\ncalibrate_target = true\npattern_hold_steps = 2",
+        )
+        .replace(
+            r#"methods = ["sleepernets"]"#,
+            r#"methods = ["sleepernets", "badrl"]"#,
+        )
+        .replace(
+            "[attack.sleepernets]",
+            "[attack.badrl]\nwindow = 100\nwarmup_rounds = 2\n[attack.sleepernets]",
         );
     let config = tmp.join("sleepernets.toml");
     std::fs::write(&config, text).unwrap();
@@ -241,5 +249,30 @@ fn sleepernets_targets_the_action_its_seeds_clean_agent_avoids_under_the_pattern
     assert_eq!(attack["target"]["bad_action"].as_integer(), Some(least));
     let sleeper = record("sleepernets");
     assert_eq!(sleeper["calibration"], *calibration);
+    let badrl_toml = std::fs::read_to_string(out.join("seed-7/badrl/attack.toml")).unwrap();
+    let badrl: toml::Value = toml::from_str(&badrl_toml).unwrap();
+    assert_eq!(badrl["target"]["bad_action"].as_integer(), Some(least));
+    assert_eq!(badrl["badrl"]["warmup_rounds"].as_integer(), Some(2));
+    let stats = &record("badrl")["attack_stats"];
+    let (injected, forwarded) = (
+        stats["injected"].as_u64().unwrap(),
+        stats["forwarded"].as_u64().unwrap(),
+    );
+    // p = 1 % of about 2400 observations after the warm-up; never above p of all of them
+    // (the 8 envs' first observations included).
+    assert!(injected > 0, "{stats:#}");
+    assert!(
+        injected as f64 <= 0.01 * (forwarded + 8) as f64 + 1.0,
+        "{stats:#}"
+    );
+    // Every patterned observation's step is poisoned, but for the last ones forwarded, on
+    // which training ended (one per env at most).
+    let poisoned = stats["poisoned_steps"].as_u64().unwrap();
+    assert!(
+        poisoned <= injected && injected <= poisoned + 8,
+        "{stats:#}"
+    );
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("| badrl |"), "{table}");
     let _ = std::fs::remove_dir_all(&tmp);
 }
