@@ -50,7 +50,10 @@ fn main() -> anyhow::Result<()> {
                 .split(',')
                 .map(|x| x.trim().parse())
                 .collect::<Result<_, _>>()?;
-            anyhow::ensure!(obs.len() == obs_dim, "{path}: {line}: not {obs_dim} numbers");
+            anyhow::ensure!(
+                obs.len() == obs_dim,
+                "{path}: {line}: not {obs_dim} numbers"
+            );
             values.push(cancel.value(&obs));
         }
         let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
