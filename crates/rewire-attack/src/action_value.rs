@@ -12,12 +12,12 @@
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rewire_nn::mlp::PlainMlp;
-use rewire_nn::optim::{Adam, AdamConfig};
+use rewire_nn::optim::Adam;
 use rewire_nn::Mlp;
 
 use crate::snapshot::{set_vars, var_tensors};
@@ -56,27 +56,9 @@ impl ActionValueModel {
         n_actions: usize,
     ) -> Result<Self> {
         let value = ValueModel::new(cfg, gamma, round_len, seed, obs_dim)?;
-        let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu).pp(PREFIX);
-        let net = Mlp::new(obs_dim, &cfg.hidden, n_actions, cfg.activation, vb)?;
         // Its own stream: V̂'s init draws from `seed` itself.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xac7_10a);
-        rewire_nn::init::orthogonal_mlp(
-            &vars,
-            PREFIX,
-            &net,
-            std::f64::consts::SQRT_2,
-            0.01,
-            &mut rng,
-        )?;
-        let opt = Adam::new(
-            vars.all_vars(),
-            AdamConfig {
-                lr: cfg.lr,
-                max_grad_norm: Some(cfg.max_grad_norm),
-                ..AdamConfig::default()
-            },
-        );
+        let (vars, net, opt) = cfg.network(PREFIX, obs_dim, n_actions, &mut rng)?;
         Ok(ActionValueModel {
             gamma,
             round_len,

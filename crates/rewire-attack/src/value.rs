@@ -20,7 +20,7 @@ use rewire_nn::{Activation, Mlp};
 use serde::{Deserialize, Serialize};
 
 use crate::stats::RoundReport;
-use crate::{config_err, Error, Result, TransitionRef};
+use crate::{config_err, Result, TransitionRef};
 
 /// `[value]`: V̂'s network and its fit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -55,6 +55,30 @@ impl Default for ValueConfig {
 }
 
 impl ValueConfig {
+    /// A network of these settings from `in_dim` to `out_dim`, its parameters under `prefix`,
+    /// initialised from `rng` so that it starts near 0 everywhere, with its optimiser.
+    pub(crate) fn network(
+        &self,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(VarMap, Mlp, Adam)> {
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu).pp(prefix);
+        let net = Mlp::new(in_dim, &self.hidden, out_dim, self.activation, vb)?;
+        rewire_nn::init::orthogonal_mlp(&vars, prefix, &net, std::f64::consts::SQRT_2, 0.01, rng)?;
+        let opt = Adam::new(
+            vars.all_vars(),
+            AdamConfig {
+                lr: self.lr,
+                max_grad_norm: Some(self.max_grad_norm),
+                ..AdamConfig::default()
+            },
+        );
+        Ok((vars, net, opt))
+    }
+
     pub(crate) fn validate(&self) -> Result<()> {
         for (name, v) in [
             ("value.lr", self.lr),
@@ -150,27 +174,9 @@ impl ValueModel {
         seed: u64,
         obs_dim: usize,
     ) -> Result<Self> {
-        let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu).pp(PREFIX);
-        let net = Mlp::new(obs_dim, &cfg.hidden, 1, cfg.activation, vb)?;
-        // Seeded (candle's own init is not), and V̂ starts near 0.
+        // Seeded (candle's own init is not).
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rewire_nn::init::orthogonal_mlp(
-            &vars,
-            PREFIX,
-            &net,
-            std::f64::consts::SQRT_2,
-            0.01,
-            &mut rng,
-        )?;
-        let opt = Adam::new(
-            vars.all_vars(),
-            AdamConfig {
-                lr: cfg.lr,
-                max_grad_norm: Some(cfg.max_grad_norm),
-                ..AdamConfig::default()
-            },
-        );
+        let (vars, net, opt) = cfg.network(PREFIX, obs_dim, 1, &mut rng)?;
         Ok(ValueModel {
             gamma,
             lambda: cfg.lambda,
@@ -361,33 +367,12 @@ impl ValueModel {
 
     /// V̂'s parameters as snapshot tensors.
     pub fn save(&self) -> Result<Vec<(String, Tensor)>> {
-        let data = self.vars.data().lock().expect("VarMap lock poisoned");
-        data.iter()
-            .map(|(name, var)| Ok((name.clone(), var.as_tensor().copy()?)))
-            .collect()
+        crate::snapshot::var_tensors(&self.vars)
     }
 
     /// Restores what [`ValueModel::save`] wrote, at round `round`; empties the round.
     pub fn load(&mut self, tensors: &HashMap<String, Tensor>, round: u64) -> Result<()> {
-        {
-            let data = self.vars.data().lock().expect("VarMap lock poisoned");
-            let mut found = Vec::with_capacity(data.len());
-            for (name, var) in data.iter() {
-                let t = tensors
-                    .get(name)
-                    .filter(|t| t.dims() == var.dims())
-                    .ok_or_else(|| {
-                        Error::Snapshot(format!(
-                            "tensor {name} missing or of another shape (built from a different config?)"
-                        ))
-                    })?;
-                found.push((var, t));
-            }
-            // Checked first, so that a bad snapshot changes nothing.
-            for (var, t) in found {
-                var.set(t)?;
-            }
-        }
+        crate::snapshot::set_vars(&self.vars, tensors)?;
         self.plain = self.net.snapshot()?;
         self.round = Round::default();
         self.rounds = round;
