@@ -41,6 +41,9 @@ enum Command {
     /// The paper's experiment from a config: train clean and poisoned agents, evaluate them
     /// under the trigger, write results.json, table.md and plots.
     Run(experiment::RunArgs),
+    /// One run of a prepared experiment (what `rewire run --ray` has a Ray task execute).
+    #[command(hide = true)]
+    RunOne(experiment::RunOneArgs),
     /// Evaluate one saved agent (or its π†) under a config's trigger protocols; prints JSON.
     Eval(experiment::eval_cmd::EvalArgs),
     /// Benchmarks.
@@ -109,6 +112,10 @@ async fn main() -> Result<()> {
         Command::Run(args) => {
             let programs = Programs::locate(cli.python)?;
             supervised(experiment::run(&args, &programs)).await?;
+        }
+        Command::RunOne(args) => {
+            let programs = Programs::locate(cli.python)?;
+            supervised(experiment::run_one(&args, &programs)).await?;
         }
         Command::Demo(args) => {
             let programs = Programs::locate(cli.python)?;

@@ -44,6 +44,17 @@ pub struct Job {
     pub eps: Option<f64>,
 }
 
+impl RunKind {
+    /// The kind a record's or `rewire run-one`'s method names: `none`, `target` or an attack.
+    pub fn from_method(method: &str) -> Result<Self> {
+        Ok(match method {
+            "none" => RunKind::None,
+            "target" => RunKind::Target,
+            other => RunKind::Attack(other.parse()?),
+        })
+    }
+}
+
 impl Job {
     /// `none`, `target` or the attack method.
     pub fn method(&self) -> &'static str {
@@ -61,6 +72,18 @@ impl Job {
             None => self.method().to_string(),
         };
         out.join(format!("seed-{}", self.seed)).join(name)
+    }
+
+    /// The arguments of `rewire run-one` that run this job of the experiment in `out`.
+    pub fn run_one_args(&self, out: &Path) -> Vec<String> {
+        let mut args = vec![
+            "run-one".to_string(),
+            format!("--out={}", out.display()),
+            format!("--seed={}", self.seed),
+            format!("--method={}", self.method()),
+        ];
+        args.extend(self.eps.map(|eps| format!("--eps={eps}")));
+        args
     }
 
     /// The clean run of the same seed, which every other run needs (π_n).
@@ -150,13 +173,8 @@ pub struct RunRecord {
 impl RunRecord {
     /// The job that wrote this record.
     pub fn job(&self) -> Job {
-        let kind = match self.method.as_str() {
-            "none" => RunKind::None,
-            "target" => RunKind::Target,
-            other => RunKind::Attack(other.parse().unwrap_or(Method::None)),
-        };
         Job {
-            kind,
+            kind: RunKind::from_method(&self.method).unwrap_or(RunKind::Attack(Method::None)),
             seed: self.seed,
             eps: self.eps,
         }

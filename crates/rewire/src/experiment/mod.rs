@@ -3,7 +3,8 @@
 //! directly, and a fresh agent trains through the poisoning proxy per method (and per ε for
 //! the bi-level attack); every one is evaluated with the trigger inactive and activated,
 //! physically and at the observation level. Runs are independent processes, `--jobs` at a
-//! time; a finished run leaves `record.json` and is skipped by a rerun.
+//! time, or tasks on a Ray cluster with `--ray ADDRESS` (each a `rewire run-one`); a finished
+//! run leaves `record.json` and is skipped by a rerun.
 
 pub mod config;
 pub mod eta;
@@ -11,6 +12,7 @@ pub mod eval_cmd;
 pub mod evaluate;
 pub mod job;
 pub mod plots;
+pub mod ray;
 pub mod report;
 
 use std::collections::VecDeque;
@@ -43,9 +45,55 @@ pub struct RunArgs {
     /// Output folder [default: runs/<config file stem>].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Runs at a time [default: the number of CPUs].
-    #[arg(long)]
+    /// Runs at a time on this machine [default: the number of CPUs].
+    #[arg(long, conflicts_with = "ray")]
     pub jobs: Option<usize>,
+    /// Run every run as a task of the Ray cluster at ADDRESS (`auto`, `HOST:6379`,
+    /// `ray://HOST:10001`) instead of on this machine; needs `make venv-ray`, and the output
+    /// folder, binaries and venv at the same paths on every node (docs/ray.md).
+    #[arg(long, value_name = "ADDRESS")]
+    pub ray: Option<String>,
+    /// CPUs a run reserves on its Ray node.
+    #[arg(long, default_value_t = 1.0, requires = "ray")]
+    pub ray_cpus: f64,
+    /// How often Ray reruns a run whose worker or node died.
+    #[arg(long, default_value_t = 3, requires = "ray")]
+    pub ray_retries: u32,
+}
+
+/// `rewire run-one` (hidden): one run of an experiment whose output folder `rewire run` has
+/// prepared; what a Ray task executes.
+#[derive(Debug, clap::Args)]
+pub struct RunOneArgs {
+    /// The experiment's output folder, with the config.toml `rewire run` wrote.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The seed.
+    #[arg(long)]
+    pub seed: u64,
+    /// `none`, `target` or an attack method.
+    #[arg(long)]
+    pub method: String,
+    /// ε of the bi-level attack (cancel: the margin).
+    #[arg(long)]
+    pub eps: Option<f64>,
+}
+
+/// Where the runs execute.
+enum Backend {
+    /// Child processes of this one.
+    Local,
+    /// Ray tasks, through the rewire_ray driver.
+    Ray(Box<ray::Driver>),
+}
+
+impl Backend {
+    async fn execute(&self, job: &Job, ctx: &ExperimentContext) -> Result<RunRecord> {
+        match self {
+            Backend::Local => job::execute(job, ctx).await,
+            Backend::Ray(driver) => driver.execute(job, ctx).await,
+        }
+    }
 }
 
 /// The config with the flags applied.
@@ -97,20 +145,30 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
     });
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     std::fs::write(out.join("config.toml"), toml::to_string(&config)?)?;
-    let jobs = args.jobs.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
-    let ctx = Arc::new(ExperimentContext {
-        config,
-        out: out.clone(),
-        programs: programs.clone(),
-        // The whole workspace's stamp (build.rs), not the learner's alone.
-        commit: Some(env!("REWIRE_RUN_COMMIT").to_string()).filter(|c| c != "unknown"),
-        versions: versions(&programs.python),
-    });
-    let records = schedule(&ctx, plan(&ctx.config), jobs.max(1)).await?;
+    let ctx = Arc::new(context(config, &out, programs, versions(&programs.python)));
+    let (backend, workers) = match &args.ray {
+        None => (
+            Backend::Local,
+            args.jobs.unwrap_or_else(|| {
+                std::thread::available_parallelism()
+                    .map(|n| n.get())
+                    .unwrap_or(1)
+            }),
+        ),
+        Some(address) => {
+            let driver = ray::Driver::start(
+                address,
+                args.ray_cpus,
+                args.ray_retries,
+                programs,
+                &out.join("logs"),
+            )
+            .await?;
+            let slots = driver.slots();
+            (Backend::Ray(Box::new(driver)), slots)
+        }
+    };
+    let records = schedule(&ctx, plan(&ctx.config), &Arc::new(backend), workers.max(1)).await?;
     write_outputs(&ctx, &records)?;
     println!("{}", std::fs::read_to_string(out.join("table.md"))?);
     println!(
@@ -119,6 +177,36 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
         plots::FILES.join(", ")
     );
     Ok(())
+}
+
+/// One run of the experiment in `args.out` (`rewire run-one`); writes its record there.
+pub async fn run_one(args: &RunOneArgs, programs: &Programs) -> Result<()> {
+    let config = ExperimentConfig::load(&args.out.join("config.toml"))?;
+    let job = Job {
+        kind: job::RunKind::from_method(&args.method)?,
+        seed: args.seed,
+        eps: args.eps,
+    };
+    // The versions go into results.json, which the driving `rewire run` writes.
+    let ctx = context(config, &args.out, programs, serde_json::Value::Null);
+    job::execute(&job, &ctx).await?;
+    Ok(())
+}
+
+fn context(
+    config: ExperimentConfig,
+    out: &std::path::Path,
+    programs: &Programs,
+    versions: serde_json::Value,
+) -> ExperimentContext {
+    ExperimentContext {
+        config,
+        out: out.to_path_buf(),
+        programs: programs.clone(),
+        // The whole workspace's stamp (build.rs), not the learner's alone.
+        commit: Some(env!("REWIRE_RUN_COMMIT").to_string()).filter(|c| c != "unknown"),
+        versions,
+    }
 }
 
 /// The versions the results depend on: rewire's, the envserver's Python packages', threads.
@@ -192,6 +280,7 @@ enum CleanState {
 async fn schedule(
     ctx: &Arc<ExperimentContext>,
     jobs: Vec<Job>,
+    backend: &Arc<Backend>,
     workers: usize,
 ) -> Result<Vec<RunRecord>> {
     let jobs_total = jobs.len();
@@ -251,8 +340,9 @@ async fn schedule(
     let wake = Arc::new(Notify::new());
     let mut handles = Vec::new();
     for _ in 0..workers {
-        let (ctx, queue, wake, bar, board) = (
+        let (ctx, backend, queue, wake, bar, board) = (
             ctx.clone(),
+            backend.clone(),
             queue.clone(),
             wake.clone(),
             bar.clone(),
@@ -262,7 +352,7 @@ async fn schedule(
             while let Some(job) = next_job(&queue, &wake, &bar, &board).await {
                 bar.set_message(format!("running {}", label(&job)));
                 let started = board.lock().expect("board lock").start(job.method());
-                let result = job::execute(&job, &ctx).await;
+                let result = backend.execute(&job, &ctx).await;
                 board
                     .lock()
                     .expect("board lock")
