@@ -10,7 +10,7 @@ export REWIRE_PROXY_BIN := $(abspath target/release/rewire-proxy)
 # Small candle MLPs run faster on one thread.
 export RAYON_NUM_THREADS ?= 1
 
-.PHONY: demo test venv build cargo-test pytest integration lint bench clean docker-images compose-demo compose-test
+.PHONY: demo test venv venv-ray ray-test build cargo-test pytest integration lint bench clean docker-images compose-demo compose-test
 
 demo: venv build
 	target/release/rewire run configs/cartpole.toml --seeds 1 --eps 0.5,4 --methods bilevel --out runs/demo
@@ -23,6 +23,14 @@ $(VENV)/.installed: envserver/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV_PY) -m pip install --quiet --upgrade pip
 	$(VENV_PY) -m pip install --quiet -e 'envserver[test]'
+	touch $@
+
+# The optional Ray backend of `rewire run --ray ADDRESS` (docs/ray.md): Ray and rewire-ray's
+# driver in the same venv.
+venv-ray: $(VENV)/.installed-ray
+
+$(VENV)/.installed-ray: $(VENV)/.installed rewire-ray/pyproject.toml
+	$(VENV_PY) -m pip install --quiet -e 'rewire-ray[test]'
 	touch $@
 
 build:
@@ -40,6 +48,11 @@ pytest: venv
 
 integration: venv build
 	bash tests/integration.sh
+
+# A Ray cluster of two nodes on this machine: a sweep on it against the local backend's, a worker
+# node killed mid-run, no process left behind (tests/test_ray.py).
+ray-test: venv-ray build
+	$(VENV_PY) -m pytest -q -s tests/test_ray.py
 
 # The compose demo's images without a registry: base images from Debian's packages, the host's
 # release binaries and wheels (docker/images.sh says why). With a registry, `docker compose -f
