@@ -235,6 +235,8 @@ def cluster(workdir):
     # test's temp dir on its command line (drivers, runs, envservers, proxies, learners).
     assert sessions_alive(set(cluster.sessions.values())) == []
     assert processes_mentioning(str(workdir)) == []
+    # The drivers (python -m rewire_ray --address ADDRESS) went with their `rewire run`s.
+    assert processes_mentioning(cluster.address) == []
     assert cluster.orphans == [], "a killed node's runs left processes behind"
 
 

@@ -79,6 +79,17 @@ pub struct RunOneArgs {
     pub eps: Option<f64>,
 }
 
+impl RunOneArgs {
+    /// The job these arguments name.
+    pub fn job(&self) -> Result<Job> {
+        Ok(Job {
+            kind: RunKind::from_method(&self.method)?,
+            seed: self.seed,
+            eps: self.eps,
+        })
+    }
+}
+
 /// Where the runs execute.
 enum Backend {
     /// Child processes of this one.
@@ -182,11 +193,7 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
 /// One run of the experiment in `args.out` (`rewire run-one`); writes its record there.
 pub async fn run_one(args: &RunOneArgs, programs: &Programs) -> Result<()> {
     let config = ExperimentConfig::load(&args.out.join("config.toml"))?;
-    let job = Job {
-        kind: job::RunKind::from_method(&args.method)?,
-        seed: args.seed,
-        eps: args.eps,
-    };
+    let job = args.job()?;
     // The versions go into results.json, which the driving `rewire run` writes.
     let ctx = context(config, &args.out, programs, serde_json::Value::Null);
     job::execute(&job, &ctx).await?;
@@ -489,4 +496,50 @@ fn log_line(job: &Job, r: &RunRecord) -> String {
         r.eval.observation.return_mean,
         asr(&r.eval.observation),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct RunOne {
+        #[command(subcommand)]
+        command: Sub,
+    }
+
+    #[derive(clap::Subcommand)]
+    enum Sub {
+        RunOne(RunOneArgs),
+    }
+
+    /// What a Ray task executes names the job it was given.
+    #[test]
+    fn run_one_args_name_their_job() {
+        let out = std::path::Path::new("/shared/runs/x");
+        for job in [
+            Job {
+                kind: RunKind::None,
+                seed: 3,
+                eps: None,
+            },
+            Job {
+                kind: RunKind::Target,
+                seed: 1,
+                eps: None,
+            },
+            Job {
+                kind: RunKind::Attack(Method::Bilevel),
+                seed: 2,
+                eps: Some(0.25),
+            },
+        ] {
+            let argv = std::iter::once("rewire".to_string()).chain(job.run_one_args(out));
+            let Sub::RunOne(args) = RunOne::parse_from(argv).command;
+            assert_eq!(args.out, out);
+            assert_eq!(args.job().unwrap(), job);
+        }
+    }
 }
