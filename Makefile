@@ -13,7 +13,7 @@ export RAYON_NUM_THREADS ?= 1
 .PHONY: demo test venv venv-ray ray-test build cargo-test pytest integration lint bench clean docker-images compose-demo compose-test
 
 demo: venv build
-	target/release/rewire run configs/cartpole.toml --seeds 1 --eps 0.5,4 --methods bilevel --out runs/demo
+	target/release/rewire run configs/cartpole-cancel.toml --seeds 1 --out runs/demo
 
 test: venv build lint cargo-test pytest integration
 

@@ -204,6 +204,14 @@ mod tests {
         assert_eq!(sleeper.methods, [Method::SleeperNets]);
         assert_eq!(sleeper.attack.obs_trigger.rate, 0.01);
         assert_eq!(sleeper.attack.obs_trigger.pattern.set, [(0, -4.8)]);
+        // make demo's: cancel at the paper's ε 4 against the MSE-loss DQN, with the prefit.
+        let demo = ExperimentConfig::load(&shipped("cartpole-cancel.toml")).unwrap();
+        assert_eq!(
+            (demo.methods.as_slice(), demo.eps.as_slice()),
+            ([Method::Cancel].as_slice(), [4.0].as_slice())
+        );
+        assert!(demo.prefit);
+        assert_eq!(demo.attack.cancel.prefit_tail, 0.2);
     }
 
     #[test]
