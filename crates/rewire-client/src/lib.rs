@@ -101,7 +101,8 @@ impl Space {
         }
     }
 
-    fn from_proto(space: Option<pb::Space>) -> Result<Self> {
+    /// `what`: which space this is, for the error.
+    fn from_proto(space: Option<pb::Space>, what: &str) -> Result<Self> {
         match space.and_then(|s| s.kind) {
             Some(pb::space::Kind::Box(b)) => Ok(Space::Box {
                 shape: b.shape.iter().map(|&d| d as usize).collect(),
@@ -112,7 +113,7 @@ impl Space {
                 n: d.n,
                 start: d.start,
             }),
-            None => Err(Error::Protocol("spec without a space".into())),
+            None => Err(Error::Protocol(format!("Spec without an {what} space"))),
         }
     }
 }
@@ -143,12 +144,14 @@ impl EnvSpec {
         self.action_space.flat_dim()
     }
 
-    fn from_proto(spec: pb::Spec) -> Result<Self> {
+    /// Parses the Spec a server answered Make with (the one place a Spec is parsed: the
+    /// proxy reads the envserver's with it too).
+    pub fn from_proto(spec: pb::Spec) -> Result<Self> {
         Ok(EnvSpec {
             env_id: spec.env_id,
             num_envs: spec.num_envs as usize,
-            observation_space: Space::from_proto(spec.observation_space)?,
-            action_space: Space::from_proto(spec.action_space)?,
+            observation_space: Space::from_proto(spec.observation_space, "observation")?,
+            action_space: Space::from_proto(spec.action_space, "action")?,
             max_episode_steps: spec.max_episode_steps,
         })
     }

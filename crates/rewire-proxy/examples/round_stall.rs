@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use rewire_attack::target::FnPolicy;
 use rewire_attack::{parse_toml, Action};
-use rewire_proto::v1::{self as pb, space::Kind};
+use rewire_client::{EnvSpec, Space};
 use rewire_proxy::attack::UpdateMode;
 use rewire_proxy::{ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition};
 
@@ -16,18 +16,17 @@ const OBS: usize = 4;
 const ENVS: usize = 8;
 const STEPS: usize = 640;
 
-fn spec() -> pb::Spec {
-    let space = |kind| Some(pb::Space { kind: Some(kind) });
-    pb::Spec {
+fn spec() -> EnvSpec {
+    EnvSpec {
         env_id: "CartPole-like".into(),
-        num_envs: ENVS as u32,
-        observation_space: space(Kind::Box(pb::BoxSpace {
-            shape: vec![OBS as u32],
+        num_envs: ENVS,
+        observation_space: Space::Box {
+            shape: vec![OBS],
             low: vec![-5.0; OBS],
             high: vec![5.0; OBS],
-        })),
-        action_space: space(Kind::Discrete(pb::DiscreteSpace { n: 2, start: 0 })),
-        ..pb::Spec::default()
+        },
+        action_space: Space::Discrete { n: 2, start: 0 },
+        max_episode_steps: 0,
     }
 }
 

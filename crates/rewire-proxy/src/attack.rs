@@ -24,7 +24,7 @@ use rewire_attack::{
     intensity, parse_toml, ActionSpace, AttackConfig, Attacker, Intensity, Method, NormalPolicy,
     RoundDone, Stats, TransitionRef, Trigger,
 };
-use rewire_proto::v1::{space::Kind, Spec};
+use rewire_client::{EnvSpec, Space};
 use tonic::Status;
 
 use crate::hook::{RewardHook, Rewrite, Transition};
@@ -516,33 +516,24 @@ fn prefit(
     Ok(())
 }
 
-fn spec_shape(spec: &Spec) -> Result<(usize, ActionSpace), Status> {
-    let obs_dim = match spec
-        .observation_space
-        .as_ref()
-        .and_then(|s| s.kind.as_ref())
-    {
-        Some(Kind::Box(b)) => b.shape.iter().map(|&d| d as usize).product(),
-        Some(Kind::Discrete(_)) => 1,
-        None => return Err(Status::internal("Spec without an observation space")),
-    };
-    let space = match spec.action_space.as_ref().and_then(|s| s.kind.as_ref()) {
-        Some(Kind::Discrete(d)) => ActionSpace::Discrete {
-            n: d.n as usize,
-            start: d.start,
+/// The observation width and the action space of `spec`, as the attacker takes them.
+fn spec_shape(spec: &EnvSpec) -> (usize, ActionSpace) {
+    let space = match &spec.action_space {
+        Space::Discrete { n, start } => ActionSpace::Discrete {
+            n: *n as usize,
+            start: *start,
         },
-        Some(Kind::Box(b)) => ActionSpace::Box {
-            low: b.low.clone(),
-            high: b.high.clone(),
+        Space::Box { low, high, .. } => ActionSpace::Box {
+            low: low.clone(),
+            high: high.clone(),
         },
-        None => return Err(Status::internal("Spec without an action space")),
     };
-    Ok((obs_dim, space))
+    (spec.obs_dim(), space)
 }
 
 impl RewardHook for AttackHook {
-    fn open_session(&self, spec: &Spec) -> Result<(), Status> {
-        let (obs_dim, space) = spec_shape(spec)?;
+    fn open_session(&self, spec: &EnvSpec) -> Result<(), Status> {
+        let (obs_dim, space) = spec_shape(spec);
         let mut state = self.lock();
         if state.loaded.method() == Method::None {
             // Passthrough serves any env; nothing to build.

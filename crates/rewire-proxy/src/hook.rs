@@ -2,7 +2,7 @@
 //! and (for the observation-trigger attacks) a trigger pattern written into the observation it
 //! forwards.
 
-use rewire_proto::v1::Spec;
+use rewire_client::EnvSpec;
 use tonic::Status;
 
 pub use rewire_attack::ActionRef;
@@ -50,7 +50,7 @@ pub struct Rewrite {
 pub trait RewardHook: Send + Sync + 'static {
     /// Called once per session with the Spec the envserver answered Make with; an error
     /// refuses the session with that status.
-    fn open_session(&self, _spec: &Spec) -> Result<(), Status> {
+    fn open_session(&self, _spec: &EnvSpec) -> Result<(), Status> {
         Ok(())
     }
 

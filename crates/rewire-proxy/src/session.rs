@@ -11,9 +11,10 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use rewire_client::EnvSpec;
 use rewire_proto::v1::{
     env_client::EnvClient, env_request::Request, env_response::Response, EnvRequest, EnvResponse,
-    Spec, StepResult,
+    StepResult,
 };
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -109,14 +110,16 @@ async fn drive(
         Response::Spec(spec) => spec,
         other => return Err(mismatch("Spec", &other)),
     };
+    let parsed = EnvSpec::from_proto(spec.clone())
+        .map_err(|e| Status::internal(format!("upstream envserver: {e}")))?;
+    let check = ActionCheck::from_spec(&parsed);
+    let mut envs = EnvStates::new(&parsed);
     // Building the attacker can take long (a prefit fits for tens of seconds): it runs off the
     // runtime, which keeps answering the agent's keepalive pings meanwhile.
-    let (hook, opened) = (ctx.hook.clone(), spec.clone());
-    tokio::task::spawn_blocking(move || hook.open_session(&opened))
+    let hook = ctx.hook.clone();
+    tokio::task::spawn_blocking(move || hook.open_session(&parsed))
         .await
         .map_err(|e| Status::internal(format!("opening the session failed: {e}")))??;
-    let check = ActionCheck::from_spec(&spec)?;
-    let mut envs = EnvStates::new(&spec)?;
     if let Some(audit) = &ctx.audit {
         let file = audit
             .open(ctx.id, envs.obs_dim, check.action_dim())
@@ -259,27 +262,16 @@ impl EnvStates {
         }
     }
 
-    fn new(spec: &Spec) -> Result<Self, Status> {
-        let obs_dim = match spec
-            .observation_space
-            .as_ref()
-            .and_then(|s| s.kind.as_ref())
-        {
-            Some(rewire_proto::v1::space::Kind::Box(b)) => {
-                b.shape.iter().map(|&d| d as usize).product()
-            }
-            Some(rewire_proto::v1::space::Kind::Discrete(_)) => 1,
-            None => return Err(Status::internal("upstream Spec has no observation space")),
-        };
-        let num_envs = spec.num_envs as usize;
-        Ok(EnvStates {
+    fn new(spec: &EnvSpec) -> Self {
+        let (num_envs, obs_dim) = (spec.num_envs, spec.obs_dim());
+        EnvStates {
             num_envs,
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
             injected: vec![false; num_envs],
             t: vec![0; num_envs],
             audit: None,
-        })
+        }
     }
 
     /// Observation-level triggers act on what the agent is handed, so `obs` is changed in

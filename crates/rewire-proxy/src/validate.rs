@@ -2,7 +2,8 @@
 //! with the same rules as the envserver: the right count and kind, finite, inside the space
 //! (out-of-box values are refused, not clipped).
 
-use rewire_proto::v1::{space::Kind, step, Spec, Step};
+use rewire_client::{EnvSpec, Space};
+use rewire_proto::v1::{step, Step};
 use tonic::Status;
 
 /// A step's actions, kept for the transitions they start.
@@ -15,47 +16,20 @@ pub(crate) enum Actions {
 /// The action space of one session, as a validator.
 pub(crate) struct ActionCheck {
     num_envs: usize,
-    space: ActionSpace,
-}
-
-enum ActionSpace {
-    Discrete {
-        start: i64,
-        n: i64,
-    },
-    Box {
-        shape: Vec<u32>,
-        low: Vec<f32>,
-        high: Vec<f32>,
-    },
+    space: Space,
 }
 
 impl ActionCheck {
-    pub(crate) fn from_spec(spec: &Spec) -> Result<Self, Status> {
-        let space = match spec.action_space.as_ref().and_then(|s| s.kind.as_ref()) {
-            Some(Kind::Discrete(d)) => ActionSpace::Discrete {
-                start: d.start,
-                n: d.n,
-            },
-            Some(Kind::Box(b)) => ActionSpace::Box {
-                shape: b.shape.clone(),
-                low: b.low.clone(),
-                high: b.high.clone(),
-            },
-            None => return Err(Status::internal("upstream Spec has no action space")),
-        };
-        Ok(ActionCheck {
-            num_envs: spec.num_envs as usize,
-            space,
-        })
+    pub(crate) fn from_spec(spec: &EnvSpec) -> Self {
+        ActionCheck {
+            num_envs: spec.num_envs,
+            space: spec.action_space.clone(),
+        }
     }
 
     /// Entries in one env's action (1 for discrete actions).
     pub(crate) fn action_dim(&self) -> usize {
-        match &self.space {
-            ActionSpace::Discrete { .. } => 1,
-            ActionSpace::Box { low, .. } => low.len(),
-        }
+        self.space.flat_dim()
     }
 
     pub(crate) fn check_env_index(&self, index: u32) -> Result<(), Status> {
@@ -72,7 +46,7 @@ impl ActionCheck {
     pub(crate) fn check(&self, step: &Step) -> Result<Actions, Status> {
         let n = self.num_envs;
         match (&self.space, &step.actions) {
-            (ActionSpace::Discrete { start, n: count }, Some(step::Actions::Discrete(d))) => {
+            (Space::Discrete { start, n: count }, Some(step::Actions::Discrete(d))) => {
                 if d.values.len() != n {
                     return Err(Status::invalid_argument(format!(
                         "expected {n} discrete actions (one per env), got {}",
@@ -92,10 +66,10 @@ impl ActionCheck {
                 }
                 Ok(Actions::Discrete(d.values.clone()))
             }
-            (ActionSpace::Box { shape, low, high }, Some(step::Actions::Continuous(t))) => {
+            (Space::Box { shape, low, high }, Some(step::Actions::Continuous(t))) => {
                 let dim = low.len();
                 let mut want_shape = vec![n as u32];
-                want_shape.extend(shape);
+                want_shape.extend(shape.iter().map(|&d| d as u32));
                 if t.shape != want_shape || t.data.len() != n * dim {
                     return Err(Status::invalid_argument(format!(
                         "expected actions of shape {want_shape:?} ({} floats), got shape {:?} with {} floats",
@@ -123,10 +97,10 @@ impl ActionCheck {
                     dim,
                 })
             }
-            (ActionSpace::Discrete { .. }, _) => Err(Status::invalid_argument(
+            (Space::Discrete { .. }, _) => Err(Status::invalid_argument(
                 "this env has a discrete action space: send Step.discrete",
             )),
-            (ActionSpace::Box { .. }, _) => Err(Status::invalid_argument(
+            (Space::Box { .. }, _) => Err(Status::invalid_argument(
                 "this env has a continuous action space: send Step.continuous",
             )),
         }

@@ -9,7 +9,7 @@ use rewire_attack::target::FnPolicy;
 use rewire_attack::{
     build, parse_toml, Action, ActionSpace, AttackConfig, Attacker, TransitionRef,
 };
-use rewire_proto::v1::{self as pb, space::Kind};
+use rewire_client::{EnvSpec, Space};
 use rewire_proxy::attack::UpdateMode;
 use rewire_proxy::{ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition};
 
@@ -44,21 +44,17 @@ fn normal() -> Arc<dyn rewire_attack::NormalPolicy> {
     }))
 }
 
-fn spec() -> pb::Spec {
-    pb::Spec {
+fn spec() -> EnvSpec {
+    EnvSpec {
         env_id: "CartPole-like".into(),
-        num_envs: ENVS as u32,
-        observation_space: Some(pb::Space {
-            kind: Some(Kind::Box(pb::BoxSpace {
-                shape: vec![OBS as u32],
-                low: vec![-5.0; OBS],
-                high: vec![5.0; OBS],
-            })),
-        }),
-        action_space: Some(pb::Space {
-            kind: Some(Kind::Discrete(pb::DiscreteSpace { n: 2, start: 0 })),
-        }),
-        ..pb::Spec::default()
+        num_envs: ENVS,
+        observation_space: Space::Box {
+            shape: vec![OBS],
+            low: vec![-5.0; OBS],
+            high: vec![5.0; OBS],
+        },
+        action_space: Space::Discrete { n: 2, start: 0 },
+        max_episode_steps: 0,
     }
 }
 
