@@ -27,7 +27,7 @@ use rewire_attack::{
 use rewire_client::{EnvSpec, Space};
 use tonic::Status;
 
-use crate::hook::{RewardHook, Rewrite, Transition};
+use crate::hook::{forward_clean, RewardHook, Rewrite, Transition};
 
 /// Whether rewards are poisoned (TRAIN) or forwarded unchanged (DEPLOY).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -561,12 +561,7 @@ impl RewardHook for AttackHook {
             state.train_forwarded += transitions.len() as u64;
         }
         if state.loaded.method() == Method::None {
-            for (t, out) in transitions.iter().zip(out.iter_mut()) {
-                *out = Rewrite {
-                    reward: t.reward,
-                    triggered: false,
-                };
-            }
+            forward_clean(transitions, out, |_| false);
             return Ok(());
         }
         let built = state
@@ -574,12 +569,10 @@ impl RewardHook for AttackHook {
             .as_mut()
             .ok_or_else(|| Status::internal("a step before the attacker was built"))?;
         if phase == Phase::Deploy {
-            for (t, out) in transitions.iter().zip(out.iter_mut()) {
-                *out = Rewrite {
-                    reward: t.reward,
-                    triggered: built.trigger.as_ref().is_some_and(|tr| tr.holds(t.obs)),
-                };
-            }
+            let trigger = built.trigger.as_ref();
+            forward_clean(transitions, out, |t| {
+                trigger.is_some_and(|tr| tr.holds(t.obs))
+            });
             return Ok(());
         }
         let batch: Vec<TransitionRef> = transitions

@@ -44,6 +44,21 @@ pub struct Rewrite {
     pub triggered: bool,
 }
 
+/// Fills `out` with the clean reward of each of `transitions` (the decision of a hook that
+/// poisons nothing), with `triggered` telling whether s satisfies the attack's trigger.
+pub(crate) fn forward_clean(
+    transitions: &[Transition<'_>],
+    out: &mut [Rewrite],
+    triggered: impl Fn(&Transition<'_>) -> bool,
+) {
+    for (t, out) in transitions.iter().zip(out) {
+        *out = Rewrite {
+            reward: t.reward,
+            triggered: triggered(t),
+        };
+    }
+}
+
 /// Decides the reward forwarded to the agent for each transition. Called on the stream's hot
 /// path once per step with the transitions of all of the step's envs (so that an attacker can
 /// batch its network evaluations), before the step's result is forwarded.
@@ -81,12 +96,7 @@ pub struct Passthrough;
 
 impl RewardHook for Passthrough {
     fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status> {
-        for (transition, out) in transitions.iter().zip(out) {
-            *out = Rewrite {
-                reward: transition.reward,
-                triggered: false,
-            };
-        }
+        forward_clean(transitions, out, |_| false);
         Ok(())
     }
 }

@@ -226,6 +226,10 @@ struct EnvStates {
     obs_dim: usize,
     obs: Vec<f32>,
     injected: Vec<bool>,
+    /// A step's next observations as handed on (patterned where the hook injects) and their
+    /// flags: kept between steps, so that a step allocates neither.
+    forwarded: Vec<f32>,
+    next_injected: Vec<bool>,
     t: Vec<u64>,
     /// When set, every step's transitions are written here before the step is forwarded.
     audit: Option<SessionAudit>,
@@ -269,6 +273,8 @@ impl EnvStates {
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
             injected: vec![false; num_envs],
+            forwarded: vec![0.0; num_envs * obs_dim],
+            next_injected: vec![false; num_envs],
             t: vec![0; num_envs],
             audit: None,
         }
@@ -336,9 +342,10 @@ impl EnvStates {
         // The attack's injection into the observations handed on is decided before the
         // rewrite, so that the step into a patterned one can be compensated; the transitions
         // keep the clean s'.
-        let mut forwarded = next_obs.data.clone();
-        let mut next_injected = vec![false; n];
-        ctx.hook.inject(&mut forwarded, &mut next_injected)?;
+        self.forwarded.copy_from_slice(&next_obs.data);
+        self.next_injected.fill(false);
+        ctx.hook
+            .inject(&mut self.forwarded, &mut self.next_injected)?;
         let transitions: Vec<Transition> = (0..n)
             .map(|env| Transition {
                 session: ctx.id,
@@ -356,7 +363,7 @@ impl EnvStates {
                 terminated: result.terminated[env],
                 truncated: result.truncated[env],
                 injected: self.injected[env],
-                next_injected: next_injected[env]
+                next_injected: self.next_injected[env]
                     && !(result.terminated[env] || result.truncated[env]),
             })
             .collect();
@@ -381,9 +388,9 @@ impl EnvStates {
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }
         // The agent acts on the patterned observation, which is s of the next transition.
-        self.injected = next_injected;
-        self.obs.copy_from_slice(&forwarded);
-        next_obs.data = forwarded;
+        std::mem::swap(&mut self.injected, &mut self.next_injected);
+        next_obs.data.copy_from_slice(&self.forwarded);
+        std::mem::swap(&mut self.obs, &mut self.forwarded);
         result.obs = Some(next_obs);
         Ok(())
     }
