@@ -60,8 +60,8 @@ pub(crate) fn forward_clean(
 }
 
 /// Decides the reward forwarded to the agent for each transition. Called on the stream's hot
-/// path once per step with the transitions of all of the step's envs (so that an attacker can
-/// batch its network evaluations), before the step's result is forwarded.
+/// path once per step with the transitions of all of the step's envs (one call, so one lock of
+/// a shared attacker, per step), before the step's result is forwarded.
 pub trait RewardHook: Send + Sync + 'static {
     /// Called once per session with the Spec the envserver answered Make with; an error
     /// refuses the session with that status.
