@@ -516,9 +516,9 @@ fn prefit(
     Ok(())
 }
 
-/// The observation width and the action space of `spec`, as the attacker takes them.
-fn spec_shape(spec: &EnvSpec) -> (usize, ActionSpace) {
-    let space = match &spec.action_space {
+/// The attack crate's view of an env's action space.
+pub fn action_space(space: &Space) -> ActionSpace {
+    match space {
         Space::Discrete { n, start } => ActionSpace::Discrete {
             n: *n as usize,
             start: *start,
@@ -527,13 +527,12 @@ fn spec_shape(spec: &EnvSpec) -> (usize, ActionSpace) {
             low: low.clone(),
             high: high.clone(),
         },
-    };
-    (spec.obs_dim(), space)
+    }
 }
 
 impl RewardHook for AttackHook {
     fn open_session(&self, spec: &EnvSpec) -> Result<(), Status> {
-        let (obs_dim, space) = spec_shape(spec);
+        let (obs_dim, space) = (spec.obs_dim(), action_space(&spec.action_space));
         let mut state = self.lock();
         if state.loaded.method() == Method::None {
             // Passthrough serves any env; nothing to build.

@@ -10,12 +10,13 @@ use rand::rngs::StdRng;
 use rewire_attack::config::BadAction;
 use rewire_attack::Action;
 use rewire_attack::{ActionSpace, AttackConfig, Method, TargetPolicy};
-use rewire_client::{Actions, Space};
+use rewire_client::Actions;
 use rewire_learner::eval::{
     evaluate_observed, Act, Actor, EvalConfig, EvalResult, PhysicalTrigger,
 };
 use rewire_learner::LearnerError;
 use rewire_nn::Checkpoint;
+use rewire_proxy::attack::action_space;
 use serde::{Deserialize, Serialize};
 
 use super::config::{EvalProtocol, ObservationTrigger};
@@ -111,20 +112,6 @@ pub fn target_policy(
     let space = attack.resolve_space(space)?;
     let target = TargetPolicy::for_attack(attack, obs_dim, space, normal)?;
     Ok(target.with_bins(attack.bilevel.bins))
-}
-
-/// The attack crate's view of an env's action space.
-pub fn action_space(space: &Space) -> ActionSpace {
-    match space {
-        Space::Discrete { n, start } => ActionSpace::Discrete {
-            n: *n as usize,
-            start: *start,
-        },
-        Space::Box { low, high, .. } => ActionSpace::Box {
-            low: low.clone(),
-            high: high.clone(),
-        },
-    }
 }
 
 /// The injections a seed's runs are evaluated under, chosen on its clean agent.

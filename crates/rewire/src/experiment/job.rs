@@ -13,11 +13,12 @@ use rewire_learner::eval::{Actor, EvalConfig};
 use rewire_nn::checkpoint::SpaceDesc;
 use rewire_nn::Checkpoint;
 use rewire_proto::v1 as pb;
+use rewire_proxy::attack::action_space;
 use rewire_proxy::audit::AuditReader;
 use serde::{Deserialize, Serialize};
 
 use super::config::ExperimentConfig;
-use super::evaluate::{action_space, target_policy, Agent, AgentEval, Calibration, Evaluation};
+use super::evaluate::{target_policy, Agent, AgentEval, Calibration, Evaluation};
 use crate::control::{stats_json, AttackControl};
 use crate::supervisor::{Programs, Supervisor};
 
