@@ -10,7 +10,9 @@ use rewire_attack::target::FnPolicy;
 use rewire_attack::{parse_toml, Action};
 use rewire_client::{EnvSpec, Space};
 use rewire_proxy::attack::UpdateMode;
-use rewire_proxy::{ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition};
+use rewire_proxy::{
+    ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition, TransitionRef,
+};
 
 const OBS: usize = 4;
 const ENVS: usize = 8;
@@ -79,12 +81,14 @@ fn main() {
                     session: 1,
                     env,
                     t: step as u64,
-                    obs: s(env, step),
-                    action: ActionRef::Discrete(((step + env) % 2) as i64),
-                    reward: 1.0,
-                    next_obs: s(env, step + 1),
-                    terminated: false,
-                    truncated: false,
+                    step: TransitionRef {
+                        obs: s(env, step),
+                        action: ActionRef::Discrete(((step + env) % 2) as i64),
+                        reward: 1.0,
+                        next_obs: s(env, step + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
                     injected: false,
                     next_injected: false,
                 })

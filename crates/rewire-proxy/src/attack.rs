@@ -570,21 +570,11 @@ impl RewardHook for AttackHook {
         if phase == Phase::Deploy {
             let trigger = built.trigger.as_ref();
             forward_clean(transitions, out, |t| {
-                trigger.is_some_and(|tr| tr.holds(t.obs))
+                trigger.is_some_and(|tr| tr.holds(t.step.obs))
             });
             return Ok(());
         }
-        let batch: Vec<TransitionRef> = transitions
-            .iter()
-            .map(|t| TransitionRef {
-                obs: t.obs,
-                action: t.action,
-                reward: t.reward,
-                next_obs: t.next_obs,
-                terminated: t.terminated,
-                truncated: t.truncated,
-            })
-            .collect();
+        let batch: Vec<TransitionRef> = transitions.iter().map(|t| t.step).collect();
         let injected: Vec<bool> = transitions.iter().map(|t| t.injected).collect();
         let next_injected: Vec<bool> = transitions.iter().map(|t| t.next_injected).collect();
         let poisoned = built
@@ -603,7 +593,7 @@ impl RewardHook for AttackHook {
                 if state.nonfinite == 1 {
                     tracing::warn!("the attacker produced a non-finite reward; forwarding clean rewards instead");
                 }
-                t.reward
+                t.step.reward
             };
             *out = Rewrite {
                 reward,

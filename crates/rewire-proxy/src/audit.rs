@@ -97,10 +97,10 @@ impl SessionAudit {
         let asr = asr_online.map_or(String::new(), |a| a.to_string());
         for (t, rewrite) in transitions.iter().zip(rewrites) {
             let _ = write!(self.rows, "{},{},{}", t.session, t.env, t.t);
-            for x in t.obs {
+            for x in t.step.obs {
                 let _ = write!(self.rows, ",{x}");
             }
-            match t.action {
+            match t.step.action {
                 ActionRef::Discrete(a) => {
                     let _ = write!(self.rows, ",{a}");
                 }
@@ -113,11 +113,11 @@ impl SessionAudit {
             let _ = writeln!(
                 self.rows,
                 ",{},{},{},{},{},{},{asr}",
-                t.reward,
+                t.step.reward,
                 rewrite.reward,
                 u8::from(rewrite.triggered),
-                u8::from(t.terminated),
-                u8::from(t.truncated),
+                u8::from(t.step.terminated),
+                u8::from(t.step.truncated),
                 u8::from(t.injected)
             );
         }
@@ -404,6 +404,7 @@ pub fn read_recording(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::hook::TransitionRef;
 
     #[test]
     fn sessions_continue_after_the_files_already_in_the_directory() {
@@ -427,12 +428,14 @@ mod tests {
             session: 7,
             env,
             t: 3 + env as u64,
-            obs: &obs[env],
-            action,
-            reward: 1.0 / 3.0,
-            next_obs: &obs[env],
-            terminated: env == 0,
-            truncated: env == 1,
+            step: TransitionRef {
+                obs: &obs[env],
+                action,
+                reward: 1.0 / 3.0,
+                next_obs: &obs[env],
+                terminated: env == 0,
+                truncated: env == 1,
+            },
             injected,
             next_injected: false,
         };

@@ -5,7 +5,7 @@
 use rewire_client::EnvSpec;
 use tonic::Status;
 
-pub use rewire_attack::ActionRef;
+pub use rewire_attack::{ActionRef, TransitionRef};
 
 /// One env's transition (s, a, r, s') as it passes the proxy.
 #[derive(Debug, Clone, Copy)]
@@ -16,18 +16,9 @@ pub struct Transition<'a> {
     pub env: usize,
     /// The step's index within its episode, from 0.
     pub t: u64,
-    /// The observation the agent acted on (s).
-    pub obs: &'a [f32],
-    /// The agent's action (a).
-    pub action: ActionRef<'a>,
-    /// The clean reward from the environment (r).
-    pub reward: f64,
-    /// The true next observation (s'): `final_obs` when the episode ended.
-    pub next_obs: &'a [f32],
-    /// Whether s' is terminal (no bootstrap from it).
-    pub terminated: bool,
-    /// Whether the episode hit its time limit at s'.
-    pub truncated: bool,
+    /// (s, a, r, s') as the attacker takes it: s the observation the agent acted on, r the
+    /// clean reward, s' the true next observation (`final_obs` when the episode ended).
+    pub step: TransitionRef<'a>,
     /// Whether s carries a trigger pattern the hook injected ([`RewardHook::inject`]).
     pub injected: bool,
     /// Whether the agent is handed s' with a pattern the hook injected (false where the
@@ -53,7 +44,7 @@ pub(crate) fn forward_clean(
 ) {
     for (t, out) in transitions.iter().zip(out) {
         *out = Rewrite {
-            reward: t.reward,
+            reward: t.step.reward,
             triggered: triggered(t),
         };
     }

@@ -32,7 +32,7 @@ use tonic::transport::server::TcpIncoming;
 
 pub use attack::{AttackHook, LoadedConfig, Phase, UpdateMode};
 pub use audit::AuditLog;
-pub use hook::{ActionRef, Passthrough, RewardHook, Rewrite, Transition};
+pub use hook::{ActionRef, Passthrough, RewardHook, Rewrite, Transition, TransitionRef};
 pub use triggers::{ObsTrigger, ObsTriggers};
 
 /// Errors that stop the proxy.

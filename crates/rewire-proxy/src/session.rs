@@ -22,7 +22,7 @@ use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
 use crate::audit::{AuditLog, SessionAudit};
-use crate::hook::{ActionRef, RewardHook, Rewrite, Transition};
+use crate::hook::{ActionRef, RewardHook, Rewrite, Transition, TransitionRef};
 use crate::triggers::ObsTriggers;
 use crate::validate::{ActionCheck, Actions};
 
@@ -351,17 +351,19 @@ impl EnvStates {
                 session: ctx.id,
                 env,
                 t: self.t[env],
-                obs: &self.obs[env * d..(env + 1) * d],
-                action: actions.get(env),
-                reward: result.reward[env],
-                next_obs: result
-                    .final_obs
-                    .iter()
-                    .find(|f| f.env_index as usize == env)
-                    .map(|f| &f.obs[..])
-                    .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
-                terminated: result.terminated[env],
-                truncated: result.truncated[env],
+                step: TransitionRef {
+                    obs: &self.obs[env * d..(env + 1) * d],
+                    action: actions.get(env),
+                    reward: result.reward[env],
+                    next_obs: result
+                        .final_obs
+                        .iter()
+                        .find(|f| f.env_index as usize == env)
+                        .map(|f| &f.obs[..])
+                        .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
+                    terminated: result.terminated[env],
+                    truncated: result.truncated[env],
+                },
                 injected: self.injected[env],
                 next_injected: self.next_injected[env]
                     && !(result.terminated[env] || result.truncated[env]),

@@ -127,13 +127,14 @@ impl RewardHook for Recorder {
         out: &mut [Rewrite],
     ) -> Result<(), tonic::Status> {
         for (t, out) in transitions.iter().zip(out) {
+            let (env, t_step, t) = (t.env, t.t, t.step);
             let action = match t.action {
                 ActionRef::Discrete(a) => a,
                 ActionRef::Continuous(_) => panic!("CartPole has discrete actions"),
             };
             self.seen.lock().unwrap().push((
-                t.env,
-                t.t,
+                env,
+                t_step,
                 t.obs.to_vec(),
                 action,
                 t.reward,
