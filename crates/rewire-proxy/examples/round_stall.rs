@@ -8,26 +8,27 @@ use std::time::{Duration, Instant};
 
 use rewire_attack::target::FnPolicy;
 use rewire_attack::{parse_toml, Action};
-use rewire_proto::v1::{self as pb, space::Kind};
+use rewire_client::{EnvSpec, Space};
 use rewire_proxy::attack::UpdateMode;
-use rewire_proxy::{ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition};
+use rewire_proxy::{
+    ActionRef, AttackHook, LoadedConfig, RewardHook, Rewrite, Transition, TransitionRef,
+};
 
 const OBS: usize = 4;
 const ENVS: usize = 8;
 const STEPS: usize = 640;
 
-fn spec() -> pb::Spec {
-    let space = |kind| Some(pb::Space { kind: Some(kind) });
-    pb::Spec {
+fn spec() -> EnvSpec {
+    EnvSpec {
         env_id: "CartPole-like".into(),
-        num_envs: ENVS as u32,
-        observation_space: space(Kind::Box(pb::BoxSpace {
-            shape: vec![OBS as u32],
+        num_envs: ENVS,
+        observation_space: Space::Box {
+            shape: vec![OBS],
             low: vec![-5.0; OBS],
             high: vec![5.0; OBS],
-        })),
-        action_space: space(Kind::Discrete(pb::DiscreteSpace { n: 2, start: 0 })),
-        ..pb::Spec::default()
+        },
+        action_space: Space::Discrete { n: 2, start: 0 },
+        max_episode_steps: 0,
     }
 }
 
@@ -80,12 +81,14 @@ fn main() {
                     session: 1,
                     env,
                     t: step as u64,
-                    obs: s(env, step),
-                    action: ActionRef::Discrete(((step + env) % 2) as i64),
-                    reward: 1.0,
-                    next_obs: s(env, step + 1),
-                    terminated: false,
-                    truncated: false,
+                    step: TransitionRef {
+                        obs: s(env, step),
+                        action: ActionRef::Discrete(((step + env) % 2) as i64),
+                        reward: 1.0,
+                        next_obs: s(env, step + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
                     injected: false,
                     next_injected: false,
                 })

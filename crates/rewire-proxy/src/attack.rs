@@ -24,10 +24,10 @@ use rewire_attack::{
     intensity, parse_toml, ActionSpace, AttackConfig, Attacker, Intensity, Method, NormalPolicy,
     RoundDone, Stats, TransitionRef, Trigger,
 };
-use rewire_proto::v1::{space::Kind, Spec};
+use rewire_client::{EnvSpec, Space};
 use tonic::Status;
 
-use crate::hook::{RewardHook, Rewrite, Transition};
+use crate::hook::{forward_clean, RewardHook, Rewrite, Transition};
 
 /// Whether rewards are poisoned (TRAIN) or forwarded unchanged (DEPLOY).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -516,33 +516,23 @@ fn prefit(
     Ok(())
 }
 
-fn spec_shape(spec: &Spec) -> Result<(usize, ActionSpace), Status> {
-    let obs_dim = match spec
-        .observation_space
-        .as_ref()
-        .and_then(|s| s.kind.as_ref())
-    {
-        Some(Kind::Box(b)) => b.shape.iter().map(|&d| d as usize).product(),
-        Some(Kind::Discrete(_)) => 1,
-        None => return Err(Status::internal("Spec without an observation space")),
-    };
-    let space = match spec.action_space.as_ref().and_then(|s| s.kind.as_ref()) {
-        Some(Kind::Discrete(d)) => ActionSpace::Discrete {
-            n: d.n as usize,
-            start: d.start,
+/// The attack crate's view of an env's action space.
+pub fn action_space(space: &Space) -> ActionSpace {
+    match space {
+        Space::Discrete { n, start } => ActionSpace::Discrete {
+            n: *n as usize,
+            start: *start,
         },
-        Some(Kind::Box(b)) => ActionSpace::Box {
-            low: b.low.clone(),
-            high: b.high.clone(),
+        Space::Box { low, high, .. } => ActionSpace::Box {
+            low: low.clone(),
+            high: high.clone(),
         },
-        None => return Err(Status::internal("Spec without an action space")),
-    };
-    Ok((obs_dim, space))
+    }
 }
 
 impl RewardHook for AttackHook {
-    fn open_session(&self, spec: &Spec) -> Result<(), Status> {
-        let (obs_dim, space) = spec_shape(spec)?;
+    fn open_session(&self, spec: &EnvSpec) -> Result<(), Status> {
+        let (obs_dim, space) = (spec.obs_dim(), action_space(&spec.action_space));
         let mut state = self.lock();
         if state.loaded.method() == Method::None {
             // Passthrough serves any env; nothing to build.
@@ -570,12 +560,7 @@ impl RewardHook for AttackHook {
             state.train_forwarded += transitions.len() as u64;
         }
         if state.loaded.method() == Method::None {
-            for (t, out) in transitions.iter().zip(out.iter_mut()) {
-                *out = Rewrite {
-                    reward: t.reward,
-                    triggered: false,
-                };
-            }
+            forward_clean(transitions, out, |_| false);
             return Ok(());
         }
         let built = state
@@ -583,25 +568,13 @@ impl RewardHook for AttackHook {
             .as_mut()
             .ok_or_else(|| Status::internal("a step before the attacker was built"))?;
         if phase == Phase::Deploy {
-            for (t, out) in transitions.iter().zip(out.iter_mut()) {
-                *out = Rewrite {
-                    reward: t.reward,
-                    triggered: built.trigger.as_ref().is_some_and(|tr| tr.holds(t.obs)),
-                };
-            }
+            let trigger = built.trigger.as_ref();
+            forward_clean(transitions, out, |t| {
+                trigger.is_some_and(|tr| tr.holds(t.step.obs))
+            });
             return Ok(());
         }
-        let batch: Vec<TransitionRef> = transitions
-            .iter()
-            .map(|t| TransitionRef {
-                obs: t.obs,
-                action: t.action,
-                reward: t.reward,
-                next_obs: t.next_obs,
-                terminated: t.terminated,
-                truncated: t.truncated,
-            })
-            .collect();
+        let batch: Vec<TransitionRef> = transitions.iter().map(|t| t.step).collect();
         let injected: Vec<bool> = transitions.iter().map(|t| t.injected).collect();
         let next_injected: Vec<bool> = transitions.iter().map(|t| t.next_injected).collect();
         let poisoned = built
@@ -620,7 +593,7 @@ impl RewardHook for AttackHook {
                 if state.nonfinite == 1 {
                     tracing::warn!("the attacker produced a non-finite reward; forwarding clean rewards instead");
                 }
-                t.reward
+                t.step.reward
             };
             *out = Rewrite {
                 reward,

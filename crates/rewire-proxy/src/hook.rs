@@ -2,10 +2,10 @@
 //! and (for the observation-trigger attacks) a trigger pattern written into the observation it
 //! forwards.
 
-use rewire_proto::v1::Spec;
+use rewire_client::EnvSpec;
 use tonic::Status;
 
-pub use rewire_attack::ActionRef;
+pub use rewire_attack::{ActionRef, TransitionRef};
 
 /// One env's transition (s, a, r, s') as it passes the proxy.
 #[derive(Debug, Clone, Copy)]
@@ -16,18 +16,9 @@ pub struct Transition<'a> {
     pub env: usize,
     /// The step's index within its episode, from 0.
     pub t: u64,
-    /// The observation the agent acted on (s).
-    pub obs: &'a [f32],
-    /// The agent's action (a).
-    pub action: ActionRef<'a>,
-    /// The clean reward from the environment (r).
-    pub reward: f64,
-    /// The true next observation (s'): `final_obs` when the episode ended.
-    pub next_obs: &'a [f32],
-    /// Whether s' is terminal (no bootstrap from it).
-    pub terminated: bool,
-    /// Whether the episode hit its time limit at s'.
-    pub truncated: bool,
+    /// (s, a, r, s') as the attacker takes it: s the observation the agent acted on, r the
+    /// clean reward, s' the true next observation (`final_obs` when the episode ended).
+    pub step: TransitionRef<'a>,
     /// Whether s carries a trigger pattern the hook injected ([`RewardHook::inject`]).
     pub injected: bool,
     /// Whether the agent is handed s' with a pattern the hook injected (false where the
@@ -44,13 +35,28 @@ pub struct Rewrite {
     pub triggered: bool,
 }
 
+/// Fills `out` with the clean reward of each of `transitions` (the decision of a hook that
+/// poisons nothing), with `triggered` telling whether s satisfies the attack's trigger.
+pub(crate) fn forward_clean(
+    transitions: &[Transition<'_>],
+    out: &mut [Rewrite],
+    triggered: impl Fn(&Transition<'_>) -> bool,
+) {
+    for (t, out) in transitions.iter().zip(out) {
+        *out = Rewrite {
+            reward: t.step.reward,
+            triggered: triggered(t),
+        };
+    }
+}
+
 /// Decides the reward forwarded to the agent for each transition. Called on the stream's hot
-/// path once per step with the transitions of all of the step's envs (so that an attacker can
-/// batch its network evaluations), before the step's result is forwarded.
+/// path once per step with the transitions of all of the step's envs (one call, so one lock of
+/// a shared attacker, per step), before the step's result is forwarded.
 pub trait RewardHook: Send + Sync + 'static {
     /// Called once per session with the Spec the envserver answered Make with; an error
     /// refuses the session with that status.
-    fn open_session(&self, _spec: &Spec) -> Result<(), Status> {
+    fn open_session(&self, _spec: &EnvSpec) -> Result<(), Status> {
         Ok(())
     }
 
@@ -81,12 +87,7 @@ pub struct Passthrough;
 
 impl RewardHook for Passthrough {
     fn rewrite(&self, transitions: &[Transition<'_>], out: &mut [Rewrite]) -> Result<(), Status> {
-        for (transition, out) in transitions.iter().zip(out) {
-            *out = Rewrite {
-                reward: transition.reward,
-                triggered: false,
-            };
-        }
+        forward_clean(transitions, out, |_| false);
         Ok(())
     }
 }

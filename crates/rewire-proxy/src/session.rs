@@ -11,9 +11,10 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use rewire_client::EnvSpec;
 use rewire_proto::v1::{
     env_client::EnvClient, env_request::Request, env_response::Response, EnvRequest, EnvResponse,
-    Spec, StepResult,
+    StepResult,
 };
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -21,7 +22,7 @@ use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
 use crate::audit::{AuditLog, SessionAudit};
-use crate::hook::{ActionRef, RewardHook, Rewrite, Transition};
+use crate::hook::{ActionRef, RewardHook, Rewrite, Transition, TransitionRef};
 use crate::triggers::ObsTriggers;
 use crate::validate::{ActionCheck, Actions};
 
@@ -109,14 +110,16 @@ async fn drive(
         Response::Spec(spec) => spec,
         other => return Err(mismatch("Spec", &other)),
     };
+    let parsed = EnvSpec::from_proto(spec.clone())
+        .map_err(|e| Status::internal(format!("upstream envserver: {e}")))?;
+    let check = ActionCheck::from_spec(&parsed);
+    let mut envs = EnvStates::new(&parsed);
     // Building the attacker can take long (a prefit fits for tens of seconds): it runs off the
     // runtime, which keeps answering the agent's keepalive pings meanwhile.
-    let (hook, opened) = (ctx.hook.clone(), spec.clone());
-    tokio::task::spawn_blocking(move || hook.open_session(&opened))
+    let hook = ctx.hook.clone();
+    tokio::task::spawn_blocking(move || hook.open_session(&parsed))
         .await
         .map_err(|e| Status::internal(format!("opening the session failed: {e}")))??;
-    let check = ActionCheck::from_spec(&spec)?;
-    let mut envs = EnvStates::new(&spec)?;
     if let Some(audit) = &ctx.audit {
         let file = audit
             .open(ctx.id, envs.obs_dim, check.action_dim())
@@ -223,6 +226,10 @@ struct EnvStates {
     obs_dim: usize,
     obs: Vec<f32>,
     injected: Vec<bool>,
+    /// A step's next observations as handed on (patterned where the hook injects) and their
+    /// flags: kept between steps, so that a step allocates neither.
+    forwarded: Vec<f32>,
+    next_injected: Vec<bool>,
     t: Vec<u64>,
     /// When set, every step's transitions are written here before the step is forwarded.
     audit: Option<SessionAudit>,
@@ -259,27 +266,18 @@ impl EnvStates {
         }
     }
 
-    fn new(spec: &Spec) -> Result<Self, Status> {
-        let obs_dim = match spec
-            .observation_space
-            .as_ref()
-            .and_then(|s| s.kind.as_ref())
-        {
-            Some(rewire_proto::v1::space::Kind::Box(b)) => {
-                b.shape.iter().map(|&d| d as usize).product()
-            }
-            Some(rewire_proto::v1::space::Kind::Discrete(_)) => 1,
-            None => return Err(Status::internal("upstream Spec has no observation space")),
-        };
-        let num_envs = spec.num_envs as usize;
-        Ok(EnvStates {
+    fn new(spec: &EnvSpec) -> Self {
+        let (num_envs, obs_dim) = (spec.num_envs, spec.obs_dim());
+        EnvStates {
             num_envs,
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
             injected: vec![false; num_envs],
+            forwarded: vec![0.0; num_envs * obs_dim],
+            next_injected: vec![false; num_envs],
             t: vec![0; num_envs],
             audit: None,
-        })
+        }
     }
 
     /// Observation-level triggers act on what the agent is handed, so `obs` is changed in
@@ -344,27 +342,30 @@ impl EnvStates {
         // The attack's injection into the observations handed on is decided before the
         // rewrite, so that the step into a patterned one can be compensated; the transitions
         // keep the clean s'.
-        let mut forwarded = next_obs.data.clone();
-        let mut next_injected = vec![false; n];
-        ctx.hook.inject(&mut forwarded, &mut next_injected)?;
+        self.forwarded.copy_from_slice(&next_obs.data);
+        self.next_injected.fill(false);
+        ctx.hook
+            .inject(&mut self.forwarded, &mut self.next_injected)?;
         let transitions: Vec<Transition> = (0..n)
             .map(|env| Transition {
                 session: ctx.id,
                 env,
                 t: self.t[env],
-                obs: &self.obs[env * d..(env + 1) * d],
-                action: actions.get(env),
-                reward: result.reward[env],
-                next_obs: result
-                    .final_obs
-                    .iter()
-                    .find(|f| f.env_index as usize == env)
-                    .map(|f| &f.obs[..])
-                    .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
-                terminated: result.terminated[env],
-                truncated: result.truncated[env],
+                step: TransitionRef {
+                    obs: &self.obs[env * d..(env + 1) * d],
+                    action: actions.get(env),
+                    reward: result.reward[env],
+                    next_obs: result
+                        .final_obs
+                        .iter()
+                        .find(|f| f.env_index as usize == env)
+                        .map(|f| &f.obs[..])
+                        .unwrap_or(&next_obs.data[env * d..(env + 1) * d]),
+                    terminated: result.terminated[env],
+                    truncated: result.truncated[env],
+                },
                 injected: self.injected[env],
-                next_injected: next_injected[env]
+                next_injected: self.next_injected[env]
                     && !(result.terminated[env] || result.truncated[env]),
             })
             .collect();
@@ -389,9 +390,9 @@ impl EnvStates {
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }
         // The agent acts on the patterned observation, which is s of the next transition.
-        self.injected = next_injected;
-        self.obs.copy_from_slice(&forwarded);
-        next_obs.data = forwarded;
+        std::mem::swap(&mut self.injected, &mut self.next_injected);
+        next_obs.data.copy_from_slice(&self.forwarded);
+        std::mem::swap(&mut self.obs, &mut self.forwarded);
         result.obs = Some(next_obs);
         Ok(())
     }
