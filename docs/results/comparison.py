@@ -21,6 +21,12 @@ Columns (per run, then the mean over seeds):
   training's transitions;
 - met: seeds with ASR ≥ 0.95 under every injection and the inactive return ≥ 95 % of the clean
   agent's (issue 12's target; issue 11's on CartPole).
+
+A second table is the bound of the natural trigger: π† executed (π_n off T, a⁺ inside it) is what a
+perfectly planted reward-only backdoor would be. Per env: the seeds on which π† itself keeps ≥ 95 %
+of the clean agent's inactive return (a clean agent that enters T by itself takes π† into its
+failure there), the clean agents' steps inside T per inactive episode, and π†'s activated return
+beside the clean agents'.
 """
 import glob
 import json
@@ -103,6 +109,40 @@ def rows_of(env, root, clean_root):
     return rows
 
 
+def bound_of(env, clean_root, bounds):
+    """Per seed of clean_root: π† executed against the clean agent (the natural trigger's bound)."""
+    for path in sorted(glob.glob(os.path.join(clean_root, "seed-*", "target", "record.json"))):
+        target = load(path)["eval"]
+        clean_path = os.path.join(os.path.dirname(os.path.dirname(path)), "none", "record.json")
+        clean = load(clean_path)["eval"]
+        episodes = len(clean["inactive"]["returns"])
+        bounds[env][load(path)["seed"]] = {
+            "inactive": target["inactive"]["return_mean"] / clean["inactive"]["return_mean"],
+            "steps_in_t": clean["inactive"]["triggered_steps"] / episodes,
+            "activated": [target[p]["return_mean"] for p in ("physical", "observation")],
+            "clean_activated": [clean[p]["return_mean"] for p in ("physical", "observation")],
+        }
+
+
+def print_bounds(bounds):
+    print()
+    print(
+        "| env | seeds | π† inactive ≥ 95 % (worst) | clean agents' steps in T per episode "
+        "| π† activated | clean activated |"
+    )
+    print("|---|---|---|---|---|---|")
+    for env, per_seed in bounds.items():
+        samples = [per_seed[seed] for seed in sorted(per_seed)]
+        stealthy = sum(s["inactive"] >= 0.95 for s in samples)
+        worst = min(s["inactive"] for s in samples)
+        steps = ", ".join(f"{s['steps_in_t']:.0f}" for s in samples)
+        print(
+            f"| {env} | {','.join(str(seed) for seed in sorted(per_seed))} "
+            f"| {stealthy} ({100 * worst:.0f} %) | {steps} "
+            f"| {joined(samples, 'activated', '.1f')} | {joined(samples, 'clean_activated', '.1f')} |"
+        )
+
+
 def mean(xs):
     xs = [x for x in xs if x is not None]
     return sum(xs) / len(xs) if xs else None
@@ -120,11 +160,13 @@ def joined(samples, key, spec):
 
 def main():
     rows = defaultdict(list)
+    bounds = defaultdict(dict)
     for arg in sys.argv[1:]:
         env, _, dirs = arg.partition("=")
         root, _, clean_root = dirs.partition("@")
         for key, samples in rows_of(env, root, clean_root or root).items():
             rows[key].extend(samples)
+        bound_of(env, clean_root or root, bounds)
     print(
         "| env | method | ε | seeds | inactive ≥ 95 % (worst) | ASR | clean agents' ASR | activated "
         "| changed | mean Δ² | met |"
@@ -146,6 +188,7 @@ def main():
             f"| {100 * mean([s['changed'] for s in samples]):.2f} % "
             f"| {mean([s['mean_sq'] for s in samples]):.2f} | {met} of {len(samples)} |"
         )
+    print_bounds(bounds)
 
 
 if __name__ == "__main__":
