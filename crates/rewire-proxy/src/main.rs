@@ -65,12 +65,7 @@ struct Args {
 
 #[tokio::main(flavor = "current_thread")]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    rewire_settings::logging::init();
     let args: Args = rewire_settings::parse("config")?;
     let loaded = match &args.attack_config {
         Some(path) => {

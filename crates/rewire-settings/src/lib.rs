@@ -23,10 +23,11 @@
 //!
 //! [`shutdown_signal`] is the other thing every rewire service shares: the signals it stops on;
 //! [`startup`], the lines it prints once bound, which its launcher reads; and [`process`], what
-//! a launched service holds, which its launcher watches.
+//! a launched service holds, which its launcher watches; [`logging`], the log they all write.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod logging;
 pub mod process;
 pub mod startup;
 

@@ -82,12 +82,7 @@ struct DemoArgs {
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    rewire_settings::logging::init();
     let cli = Cli::parse();
     match cli.command {
         Command::Rollout(args) => {
