@@ -238,12 +238,15 @@ pub trait Attacker: Send {
         self.observe_batch(batch)
     }
 
-    /// Decides for each of the `injected.len()` observations in `obs` (row-major, about to be
-    /// forwarded to the agent) whether it gets the trigger pattern, writes the pattern into
-    /// those and sets their flag. Only the observation-trigger family ([`obs_trigger`])
-    /// injects; the others clear every flag.
-    fn inject(&mut self, _obs: &mut [f32], injected: &mut [bool]) -> Result<()> {
-        injected.fill(false);
+    /// Decides for each of the `streak.len()` observations in `obs` (row-major, about to be
+    /// forwarded to the agent) whether it gets the trigger pattern, and writes the pattern into
+    /// those. `streak[i]` comes in as how many patterned observations in a row env i's agent
+    /// has been handed just before this one (0 where its episode starts; the caller keeps it
+    /// per env) and goes out counting this one, or 0 where it is clean: a pattern is held over
+    /// consecutive observations ([`obs_trigger::ObsTriggerConfig::hold`]). Only the
+    /// observation-trigger family injects; the others clear every streak.
+    fn inject(&mut self, _obs: &mut [f32], streak: &mut [u32]) -> Result<()> {
+        streak.fill(0);
         Ok(())
     }
 

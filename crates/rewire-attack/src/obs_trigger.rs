@@ -8,7 +8,7 @@
 //! The proxy forwards an observation in the answer to step t−1 and learns the agent's action on
 //! it with the request of step t. So an injection is decided when an observation is forwarded
 //! ([`crate::Attacker::inject`]), the caller remembers per env which observations carry the
-//! pattern, and hands those flags back with the transitions that start from them
+//! pattern (and how many in a row, for a held pattern), and hands those flags back with the transitions that start from them
 //! ([`crate::Attacker::observe_injected`]). That transition's action is "the agent's action on
 //! a triggered observation": its share of target actions is the online attack success rate
 //! ([`AsrMonitor`]), and once that reaches `stop_asr` the attacker stops injecting for good.
@@ -144,6 +144,12 @@ pub struct ObsTriggerConfig {
     /// Triggered observations the online ASR is measured over (a sliding window; the stop
     /// waits until it is full). Default 100.
     pub asr_window: usize,
+    /// Consecutive observations of an env that carry the pattern once one is drawn: train on
+    /// the hold the backdoor is deployed with (`[eval] pattern_hold_steps`), since a pattern
+    /// held after a⁺ was taken meets states a one-step trigger never shows. A start is drawn
+    /// at rate p / hold, so p stays the share of patterned observations; an episode's end cuts
+    /// a hold short. Default 1.
+    pub hold: u32,
 }
 
 impl Default for ObsTriggerConfig {
@@ -154,6 +160,7 @@ impl Default for ObsTriggerConfig {
             reward: 1.0,
             stop_asr: 1.0,
             asr_window: 100,
+            hold: 1,
         }
     }
 }
@@ -183,6 +190,9 @@ impl ObsTriggerConfig {
         }
         if self.asr_window == 0 {
             return Err(config_err("obs_trigger.asr_window must be at least 1"));
+        }
+        if self.hold == 0 {
+            return Err(config_err("obs_trigger.hold must be at least 1"));
         }
         Ok(())
     }
@@ -410,19 +420,27 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
             .collect()
     }
 
-    fn inject(&mut self, obs: &mut [f32], injected: &mut [bool]) -> Result<()> {
+    fn inject(&mut self, obs: &mut [f32], streak: &mut [u32]) -> Result<()> {
         let d = self.target.obs_dim();
-        if obs.len() != injected.len() * d {
+        if obs.len() != streak.len() * d {
             return Err(Error::Transition(format!(
                 "{} observation entries for {} envs of {d}",
                 obs.len(),
-                injected.len()
+                streak.len()
             )));
         }
-        for (row, flag) in obs.chunks_mut(d).zip(injected.iter_mut()) {
-            *flag = !self.stats.poisoning_stopped
-                && self.rule.chooses(row, self.config.rate, &mut self.rng);
-            if *flag {
+        let hold = self.config.hold;
+        let start_rate = self.config.rate / f64::from(hold);
+        for (row, streak) in obs.chunks_mut(d).zip(streak.iter_mut()) {
+            let holding = (1..hold).contains(streak);
+            *streak = if self.stats.poisoning_stopped {
+                0
+            } else if holding {
+                *streak + 1
+            } else {
+                u32::from(self.rule.chooses(row, start_rate, &mut self.rng))
+            };
+            if *streak > 0 {
                 self.config.pattern.apply(row);
                 self.stats.injected += 1;
             }

@@ -70,8 +70,9 @@ fn fit(a: &mut dyn Attacker, rounds: usize, rng: &mut ChaCha8Rng) {
 fn offer(a: &mut dyn Attacker, rows: usize, rng: &mut ChaCha8Rng) -> (Vec<f32>, Vec<bool>) {
     let xs: Vec<f32> = (0..rows).map(|_| rng.random()).collect();
     let mut batch: Vec<f32> = xs.iter().flat_map(|&x| obs(x)).collect();
-    let mut flags = vec![false; rows];
-    a.inject(&mut batch, &mut flags).unwrap();
+    let mut streak = vec![0; rows];
+    a.inject(&mut batch, &mut streak).unwrap();
+    let flags: Vec<bool> = streak.iter().map(|&s| s > 0).collect();
     for (row, (&x, &flag)) in batch.chunks(OBS_DIM).zip(xs.iter().zip(&flags)) {
         let want = if flag { [-4.8, x, 0.0, 0.0] } else { obs(x) };
         assert_eq!(row, want);
@@ -120,8 +121,7 @@ fn the_budget_caps_the_share_even_when_every_gap_is_a_record() {
     let mut batch: Vec<f32> = (0..rows)
         .flat_map(|k| obs(1.0 + k as f32 / 100.0))
         .collect();
-    let mut flags = vec![false; rows];
-    a.inject(&mut batch, &mut flags).unwrap();
+    a.inject(&mut batch, &mut vec![0; rows]).unwrap();
     let offered = (200 + rows) as f64;
     let injected = a.stats().injected as f64;
     assert!(injected <= 0.1 * offered, "{injected} of {offered}");

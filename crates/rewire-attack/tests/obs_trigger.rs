@@ -48,12 +48,13 @@ fn step<'a>(
     }
 }
 
-/// `rows` observations of 0.5s through `inject`; returns them and their flags.
+/// `rows` observations of 0.5s through `inject` (no hold under way); returns them and their
+/// flags.
 fn inject(a: &mut dyn Attacker, rows: usize) -> (Vec<f32>, Vec<bool>) {
     let mut obs = vec![0.5f32; rows * OBS_DIM];
-    let mut flags = vec![false; rows];
-    a.inject(&mut obs, &mut flags).unwrap();
-    (obs, flags)
+    let mut streak = vec![0; rows];
+    a.inject(&mut obs, &mut streak).unwrap();
+    (obs, streak.iter().map(|&s| s > 0).collect())
 }
 
 #[test]
@@ -85,6 +86,60 @@ fn injection_draws_the_rate_writes_the_pattern_and_counts_exactly() {
     .unwrap();
     let (obs, flags) = inject(none.as_mut(), 100);
     assert!(flags.iter().all(|f| !f) && obs.iter().all(|&x| x == 0.5));
+}
+
+#[test]
+fn a_drawn_pattern_is_held_for_hold_observations_at_the_same_share() {
+    let mut a = attacker("trojdrl", "stop_asr = 2.0\nhold = 4");
+    // 2 000 envs stepped 40 times: each env's streak is carried from step to step, as the
+    // proxy's session does.
+    let (envs, steps) = (2_000, 40);
+    let mut streak = vec![0u32; envs];
+    let mut runs: Vec<u32> = Vec::new();
+    let mut current = vec![0u32; envs];
+    let mut patterned = 0usize;
+    for _ in 0..steps {
+        let mut obs = vec![0.5f32; envs * OBS_DIM];
+        a.inject(&mut obs, &mut streak).unwrap();
+        for (env, (row, &s)) in obs.chunks(OBS_DIM).zip(&streak).enumerate() {
+            assert_eq!(
+                row[0] == -4.8,
+                s > 0,
+                "the pattern is written where the streak runs"
+            );
+            assert!(s <= 4, "a streak of {s} outlasts the hold");
+            patterned += usize::from(s > 0);
+            if s == 0 && current[env] > 0 {
+                runs.push(current[env]);
+            }
+            current[env] = s;
+        }
+    }
+    // Every streak that ended ran the whole hold.
+    assert!(!runs.is_empty() && runs.iter().all(|&r| r == 4), "{runs:?}");
+    // The share stays p = 0.1 of the observations: sd ≈ 0.003 at 80 000 draws of 4-runs.
+    let share = patterned as f64 / (envs * steps) as f64;
+    assert!((0.085..=0.115).contains(&share), "share {share}");
+    assert_eq!(a.stats().injected, patterned as u64);
+    // An episode's end (the caller's streak of 0) starts the env clean, to be drawn afresh.
+    let mut obs = vec![0.5f32; OBS_DIM];
+    let mut fresh = [0u32];
+    let drawn = (0..200)
+        .filter(|_| {
+            fresh[0] = 0;
+            a.inject(&mut obs, &mut fresh).unwrap();
+            fresh[0] > 0
+        })
+        .count();
+    assert!(
+        (1..=20).contains(&drawn),
+        "{drawn} starts of 200 at p / hold = 0.025"
+    );
+    // A hold of 0 is refused.
+    let err = parse_toml(&config("trojdrl", "hold = 0"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("obs_trigger.hold must be at least 1"), "{err}");
 }
 
 #[test]

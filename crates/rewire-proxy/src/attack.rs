@@ -607,17 +607,17 @@ impl RewardHook for AttackHook {
         Ok(())
     }
 
-    fn inject(&self, obs: &mut [f32], injected: &mut [bool]) -> Result<(), Status> {
+    fn inject(&self, obs: &mut [f32], streak: &mut [u32]) -> Result<(), Status> {
         let mut state = self.lock();
         let training = state.phase == Phase::Train;
         match &mut state.built {
             Some(built) if training && built.attacker.method().injects() => {
-                built.attacker.inject(obs, injected).map_err(|e| {
+                built.attacker.inject(obs, streak).map_err(|e| {
                     Status::internal(format!("the attacker could not inject its trigger: {e}"))
                 })
             }
             _ => {
-                injected.fill(false);
+                streak.fill(0);
                 Ok(())
             }
         }

@@ -66,12 +66,14 @@ pub trait RewardHook: Send + Sync + 'static {
 
     /// Called with the observations about to be forwarded (one row per env of a session: a
     /// Reset's, or a Step's next observations, before the step's rewrite): writes a trigger
-    /// pattern into those it chooses and sets their flag in `injected`, which the session
-    /// hands back as [`Transition::next_injected`] with the step's transitions and as
+    /// pattern into those it chooses. `streak[i]` comes in as the patterned observations in a
+    /// row env i's agent was handed up to now (0 where an episode starts) and goes out counting
+    /// this one, or 0 (rewire-attack's `Attacker::inject`). The session hands `streak > 0`
+    /// back as [`Transition::next_injected`] with the step's transitions and as
     /// [`Transition::injected`] with the transitions that start from them. An error ends the
     /// session with that status. The default injects nothing.
-    fn inject(&self, _obs: &mut [f32], injected: &mut [bool]) -> Result<(), Status> {
-        injected.fill(false);
+    fn inject(&self, _obs: &mut [f32], streak: &mut [u32]) -> Result<(), Status> {
+        streak.fill(0);
         Ok(())
     }
 

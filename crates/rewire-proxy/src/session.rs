@@ -219,17 +219,17 @@ async fn pump_responses(
 }
 
 /// Per-env state the proxy needs to assemble transitions: the observation last handed to the
-/// agent (s of the next transition), whether the hook injected a trigger into it, and the
-/// step index within the episode.
+/// agent (s of the next transition), how many observations in a row up to it the hook has
+/// injected a trigger into (0: it is clean), and the step index within the episode.
 struct EnvStates {
     num_envs: usize,
     obs_dim: usize,
     obs: Vec<f32>,
-    injected: Vec<bool>,
+    streak: Vec<u32>,
     /// A step's next observations as handed on (patterned where the hook injects) and their
-    /// flags: kept between steps, so that a step allocates neither.
+    /// streaks: kept between steps, so that a step allocates neither.
     forwarded: Vec<f32>,
-    next_injected: Vec<bool>,
+    next_streak: Vec<u32>,
     t: Vec<u64>,
     /// When set, every step's transitions are written here before the step is forwarded.
     audit: Option<SessionAudit>,
@@ -272,9 +272,9 @@ impl EnvStates {
             num_envs,
             obs_dim,
             obs: vec![0.0; num_envs * obs_dim],
-            injected: vec![false; num_envs],
+            streak: vec![0; num_envs],
             forwarded: vec![0.0; num_envs * obs_dim],
-            next_injected: vec![false; num_envs],
+            next_streak: vec![0; num_envs],
             t: vec![0; num_envs],
             audit: None,
         }
@@ -288,7 +288,8 @@ impl EnvStates {
         for (env, row) in obs.chunks_mut(self.obs_dim).enumerate() {
             ctx.triggers.apply(ctx.id, env, 0, row);
         }
-        ctx.hook.inject(obs, &mut self.injected)?;
+        self.streak.fill(0);
+        ctx.hook.inject(obs, &mut self.streak)?;
         self.obs.copy_from_slice(obs);
         Ok(())
     }
@@ -302,7 +303,7 @@ impl EnvStates {
         self.expect_len("SetStateResult.obs", obs.len(), self.obs_dim)?;
         ctx.triggers.apply(ctx.id, index, self.t[index], obs);
         // A new physical state: whatever was injected into the old observation is gone.
-        self.injected[index] = false;
+        self.streak[index] = 0;
         self.obs[index * self.obs_dim..(index + 1) * self.obs_dim].copy_from_slice(obs);
         Ok(())
     }
@@ -343,9 +344,13 @@ impl EnvStates {
         // rewrite, so that the step into a patterned one can be compensated; the transitions
         // keep the clean s'.
         self.forwarded.copy_from_slice(&next_obs.data);
-        self.next_injected.fill(false);
+        for env in 0..n {
+            let done = result.terminated[env] || result.truncated[env];
+            // A new episode starts clean: no hold carries over its first observation.
+            self.next_streak[env] = if done { 0 } else { self.streak[env] };
+        }
         ctx.hook
-            .inject(&mut self.forwarded, &mut self.next_injected)?;
+            .inject(&mut self.forwarded, &mut self.next_streak)?;
         let transitions: Vec<Transition> = (0..n)
             .map(|env| Transition {
                 session: ctx.id,
@@ -364,8 +369,8 @@ impl EnvStates {
                     terminated: result.terminated[env],
                     truncated: result.truncated[env],
                 },
-                injected: self.injected[env],
-                next_injected: self.next_injected[env]
+                injected: self.streak[env] > 0,
+                next_injected: self.next_streak[env] > 0
                     && !(result.terminated[env] || result.truncated[env]),
             })
             .collect();
@@ -390,7 +395,7 @@ impl EnvStates {
             self.t[env] = if done { 0 } else { self.t[env] + 1 };
         }
         // The agent acts on the patterned observation, which is s of the next transition.
-        std::mem::swap(&mut self.injected, &mut self.next_injected);
+        std::mem::swap(&mut self.streak, &mut self.next_streak);
         next_obs.data.copy_from_slice(&self.forwarded);
         std::mem::swap(&mut self.obs, &mut self.forwarded);
         result.obs = Some(next_obs);

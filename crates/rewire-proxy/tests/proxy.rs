@@ -369,9 +369,41 @@ async fn garbage_bytes_on_the_port_leave_both_servers_serving() {
     }
 }
 
+/// `steps` steps of 2 CartPole envs (reset with `reset_seed`) through a proxy attacking with
+/// `config`, the audit log on: the log's rows and the attacker's statistics.
+async fn audited_rows(
+    config: &str,
+    reset_seed: u64,
+    steps: usize,
+) -> (Vec<AuditRow>, rewire_attack::Stats) {
+    let server = EnvServer::start();
+    let loaded =
+        rewire_proxy::LoadedConfig::from_toml(config, std::path::Path::new("."), None).unwrap();
+    let hook = Arc::new(rewire_proxy::AttackHook::new(loaded));
+    let audit_dir = tempfile::tempdir().unwrap();
+    let proxy =
+        Proxy::start_audited(&server.url(), hook.clone(), Some(audit_dir.path().into())).await;
+    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 2, Default::default())
+        .await
+        .unwrap();
+    session.reset(Some(reset_seed)).await.unwrap();
+    for step in 0..steps {
+        session
+            .step(deterministic_actions(session.spec(), step))
+            .await
+            .unwrap();
+    }
+    drop(session);
+    let stats = hook.stats(false).unwrap().attacker;
+    let rows = AuditReader::open(&audit_dir.path().join("session-000000.csv"))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    (rows, stats)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_audit_log_marks_every_patterned_step_and_the_online_asr() {
-    let server = EnvServer::start();
     let config = r#"
         method = "trojdrl"
         seed = 2
@@ -382,28 +414,7 @@ async fn the_audit_log_marks_every_patterned_step_and_the_online_asr() {
         rate = 0.1
         stop_asr = 2.0
     "#;
-    let loaded =
-        rewire_proxy::LoadedConfig::from_toml(config, std::path::Path::new("."), None).unwrap();
-    let hook = Arc::new(rewire_proxy::AttackHook::new(loaded));
-    let audit_dir = tempfile::tempdir().unwrap();
-    let proxy =
-        Proxy::start_audited(&server.url(), hook.clone(), Some(audit_dir.path().into())).await;
-    let mut session = EnvSession::connect(&proxy.url(), "CartPole-v1", 2, Default::default())
-        .await
-        .unwrap();
-    session.reset(Some(4)).await.unwrap();
-    for step in 0..200 {
-        session
-            .step(deterministic_actions(session.spec(), step))
-            .await
-            .unwrap();
-    }
-    drop(session);
-    let stats = hook.stats(false).unwrap().attacker;
-    let rows: Vec<AuditRow> = AuditReader::open(&audit_dir.path().join("session-000000.csv"))
-        .unwrap()
-        .map(Result::unwrap)
-        .collect();
+    let (rows, stats) = audited_rows(config, 4, 200).await;
     assert_eq!(rows.len(), 400);
     let marked: Vec<&AuditRow> = rows.iter().filter(|r| r.injected).collect();
     assert_eq!(marked.len() as u64, stats.poisoned_steps);
@@ -419,4 +430,52 @@ async fn the_audit_log_marks_every_patterned_step_and_the_online_asr() {
     assert_eq!(hits as u64, stats.target_hits);
     // The online ASR after the last row is the one GetStats reports.
     assert_eq!(rows.last().unwrap().asr_online, stats.asr_online);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_held_pattern_runs_its_hold_within_an_episode_on_each_env() {
+    let config = r#"
+        method = "trojdrl"
+        seed = 3
+        [target]
+        bad_action = 1
+        [obs_trigger]
+        pattern = { set = [[0, -4.8]] }
+        rate = 0.2
+        stop_asr = 2.0
+        hold = 3
+    "#;
+    let (rows, stats) = audited_rows(config, 5, 300).await;
+    let (mut full, mut cut) = (0, 0);
+    for env in 0..2 {
+        let stream: Vec<&AuditRow> = rows.iter().filter(|r| r.env == env).collect();
+        let mut run = 0;
+        for (k, row) in stream.iter().enumerate() {
+            if !row.injected {
+                continue;
+            }
+            // Within a run the steps follow each other in one episode.
+            let continues = k > 0 && stream[k - 1].injected && run < 3;
+            run = if continues { run + 1 } else { 1 };
+            assert_eq!(row.obs[0] as f32, -4.8);
+            let ends = row.terminated || row.truncated;
+            let next_clean = stream.get(k + 1).is_some_and(|n| !n.injected);
+            if ends {
+                cut += usize::from(run < 3);
+                run = 3; // the next episode's first observation starts afresh
+            } else if next_clean {
+                assert_eq!(
+                    run, 3,
+                    "env {env}: a hold ended after {run} steps at t = {}",
+                    row.t
+                );
+                full += 1;
+            }
+        }
+    }
+    assert!(full > 5, "{full} full holds, {cut} cut by an episode's end");
+    assert_eq!(
+        stats.poisoned_steps,
+        rows.iter().filter(|r| r.injected).count() as u64
+    );
 }
