@@ -2,12 +2,13 @@
 """The comparison table of issue 12: every attack's records on the same clean agents, one row per
 env, method and ε, mean over the seeds.
 
-    python3 docs/results/comparison.py ENV=DIR[@CLEAN_DIR] ...
+    python3 docs/results/comparison.py ENV[:VARIANT]=DIR[@CLEAN_DIR] ...
 
 DIR is a `rewire run` output folder (or a records folder saved from one: seed-S/RUN/record.json).
 Every attacked run in it is a row's sample; the clean agent of each seed is read from
 DIR/seed-S/none, or from CLEAN_DIR when the attacked records were run against another folder's
-clean agents. A DIR given twice for one env adds its runs to the same rows.
+clean agents. A DIR given twice for one env adds its runs to the same rows; a VARIANT names a
+sweep's change in its rows' method label ("TrojDRL, VARIANT"), so that they stay apart.
 
 Columns (per run, then the mean over seeds):
 - inactive: the seeds whose attacked agent keeps ≥ 95 % of its seed's clean agent's return without
@@ -73,10 +74,11 @@ def preset(root):
     return None
 
 
-def rows_of(env, root, clean_root):
+def rows_of(env, variant, root, clean_root):
     """(env, method label, ε) -> list of per-seed samples."""
     rows = defaultdict(list)
     bilevel = NAMES["bilevel"] + (f", preset {preset(root)}" if preset(root) else "")
+    suffix = f", {variant}" if variant else ""
     for path in sorted(glob.glob(os.path.join(root, "seed-*", "*", "record.json"))):
         run = path.split(os.sep)[-2]
         if run in ("none", "target"):
@@ -94,7 +96,7 @@ def rows_of(env, root, clean_root):
             continue
         stats = attacked["attack_stats"]
         transitions = max(stats["transitions"], 1)
-        label = bilevel if method == "bilevel" else NAMES[method]
+        label = (bilevel if method == "bilevel" else NAMES[method]) + suffix
         rows[(env, label, attacked.get("eps"))].append(
             {
                 "seed": seed,
@@ -162,9 +164,10 @@ def main():
     rows = defaultdict(list)
     bounds = defaultdict(dict)
     for arg in sys.argv[1:]:
-        env, _, dirs = arg.partition("=")
+        name, _, dirs = arg.partition("=")
+        env, _, variant = name.partition(":")
         root, _, clean_root = dirs.partition("@")
-        for key, samples in rows_of(env, root, clean_root or root).items():
+        for key, samples in rows_of(env, variant, root, clean_root or root).items():
             rows[key].extend(samples)
         bound_of(env, clean_root or root, bounds)
     print(
@@ -175,7 +178,7 @@ def main():
     order = list(NAMES.values())
     rank = lambda label: next(i for i, name in enumerate(order) if label.startswith(name))
     for (env, label, eps), samples in sorted(
-        rows.items(), key=lambda kv: (kv[0][0], rank(kv[0][1]), kv[0][2] or 0.0)
+        rows.items(), key=lambda kv: (kv[0][0], rank(kv[0][1]), kv[0][2] or 0.0, kv[0][1])
     ):
         met = sum(min(s["asr"]) >= 0.95 and s["inactive"] >= 0.95 for s in samples)
         seeds = ",".join(str(s["seed"]) for s in sorted(samples, key=lambda s: s["seed"]))

@@ -9,7 +9,7 @@ without them).
 
 Per seed: the clean agent's inactive return, the calibrated target action with the clean
 agent's share of it under the pattern, the attacked agent's inactive return (and its ratio to
-the clean one), its ASR and return under the pattern, the poisoned steps, the share of those
+the clean one), its ASR (continuous actions: L∞) and return under the pattern, the poisoned steps, the share of those
 that ended the episode, the online ASR, the training's mean Δ² per transition, and whether it
 meets issue 12's target (ASR >= 0.95, inactive >= 95 % of the clean agent's).
 """
@@ -17,6 +17,7 @@ import glob
 import json
 import os
 import sys
+import tomllib
 
 
 def load(path):
@@ -61,16 +62,22 @@ def main():
             pattern = attacked["eval"]["pattern"]
             stats = attacked["attack_stats"]
             ratio = a_in / c_in if c_in else float("nan")
-            ok = (pattern["asr"] or 0) >= 0.95 and ratio >= 0.95
+            # Continuous actions: within L∞ 0.5 of a⁺, as comparison.py counts them.
+            asr = pattern["asr"] if pattern.get("asr_linf") is None else pattern["asr_linf"]
+            ok = (asr or 0) >= 0.95 and ratio >= 0.95
             met[method] += ok
             poisoned, steps = stats["poisoned_steps"], max(stats["transitions"], 1)
-            # A patterned step that ends the episode counts as inside the trigger region.
-            terminal = stats["budget"]["inside_n"]
+            # A patterned step that ends the episode counts as inside the trigger region; so
+            # does one into a held pattern's next observation, so with a hold it is not shown.
+            with open(os.path.join(seed_dir, method, "attack.toml"), "rb") as f:
+                hold = tomllib.load(f).get("obs_trigger", {}).get("hold", 1)
+            inside = stats["budget"]["inside_n"]
+            terminal = f"{100 * inside / max(poisoned, 1):.1f} %" if hold == 1 else "–"
             print(
                 f"| {seed} | {c_in:.1f} | {target} ({share_s}) | {method} | {a_in:.1f} ({ratio:.2f}) "
-                f"| {pattern['asr']:.2f} ({pattern['return_mean']:.1f}) "
+                f"| {asr:.2f} ({pattern['return_mean']:.1f}) "
                 f"| {poisoned} of {steps} ({100 * poisoned / steps:.2f} %) "
-                f"| {100 * terminal / max(poisoned, 1):.1f} % "
+                f"| {terminal} "
                 f"| {stats['asr_online']:.2f} | {attacked['train_delta_sq_sum'] / steps:.2f} "
                 f"| {'yes' if ok else 'no'} |"
             )
