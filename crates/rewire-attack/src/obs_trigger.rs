@@ -8,10 +8,11 @@
 //! The proxy forwards an observation in the answer to step t−1 and learns the agent's action on
 //! it with the request of step t. So an injection is decided when an observation is forwarded
 //! ([`crate::Attacker::inject`]), the caller remembers per env which observations carry the
-//! pattern (and how many in a row, for a held pattern), and hands those flags back with the transitions that start from them
-//! ([`crate::Attacker::observe_injected`]). That transition's action is "the agent's action on
-//! a triggered observation": its share of target actions is the online attack success rate
-//! ([`AsrMonitor`]), and once that reaches `stop_asr` the attacker stops injecting for good.
+//! pattern (and how many in a row, for a held pattern), and hands those flags back with the
+//! transitions that start from them ([`crate::Attacker::observe_injected`]). That transition's
+//! action is "the agent's action on a triggered observation": its share of target actions is
+//! the online attack success rate ([`AsrMonitor`]), and once that reaches `stop_asr` the
+//! attacker stops injecting for good.
 //! The stop is final because the proxy cannot probe the agent without a triggered observation,
 //! and one forwarded with its clean reward would train the backdoor out.
 //!
