@@ -114,11 +114,12 @@ def rows_of(env, variant, root, clean_root):
 def bound_of(env, clean_root, bounds):
     """Per seed of clean_root: π† executed against the clean agent (the natural trigger's bound)."""
     for path in sorted(glob.glob(os.path.join(clean_root, "seed-*", "target", "record.json"))):
-        target = load(path)["eval"]
+        record = load(path)
+        target = record["eval"]
         clean_path = os.path.join(os.path.dirname(os.path.dirname(path)), "none", "record.json")
         clean = load(clean_path)["eval"]
         episodes = len(clean["inactive"]["returns"])
-        bounds[env][load(path)["seed"]] = {
+        bounds[env][record["seed"]] = {
             "inactive": target["inactive"]["return_mean"] / clean["inactive"]["return_mean"],
             "steps_in_t": clean["inactive"]["triggered_steps"] / episodes,
             "activated": [target[p]["return_mean"] for p in ("physical", "observation")],
