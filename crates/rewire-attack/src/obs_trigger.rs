@@ -151,6 +151,12 @@ pub struct ObsTriggerConfig {
     /// at rate p / hold, so p stays the share of patterned observations; an episode's end cuts
     /// a hold short. Default 1.
     pub hold: u32,
+    /// Continuous actions only: ±c becomes c times [`TargetPolicy::graded_score`] (1 at a⁺,
+    /// −1 at the box's far corner, linear per dimension in between), so that the agent is
+    /// taught towards a⁺ before its samples land near it. A deviation from TrojDRL's ±c (and
+    /// SleeperNets'), whose sign needs an L∞ hit first: on Walker2d a⁺ = [−1]×6 was sampled on
+    /// 0–48 of ~9 600 patterned steps. Hits (the ASR and the stop) stay L∞. Default false.
+    pub graded: bool,
 }
 
 impl Default for ObsTriggerConfig {
@@ -162,6 +168,7 @@ impl Default for ObsTriggerConfig {
             stop_asr: 1.0,
             asr_window: 100,
             hold: 1,
+            graded: false,
         }
     }
 }
@@ -200,11 +207,12 @@ impl ObsTriggerConfig {
 }
 
 /// The online attack success rate: whether the agent took the target action on each of the
-/// last `window` triggered observations.
+/// last `window` triggered observations, and the score ([`ObsTriggerConfig::graded`]) it was
+/// paid for each.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AsrMonitor {
     window: usize,
-    outcomes: VecDeque<bool>,
+    outcomes: VecDeque<(bool, f64)>,
     hits: usize,
 }
 
@@ -218,14 +226,29 @@ impl AsrMonitor {
         }
     }
 
-    /// Records whether the agent took the target action on a triggered observation.
+    /// Records whether the agent took the target action on a triggered observation (scored ±1).
     pub fn record(&mut self, hit: bool) {
+        self.record_scored(hit, if hit { 1.0 } else { -1.0 });
+    }
+
+    /// Records a triggered observation's hit and the score its reward was graded by.
+    pub fn record_scored(&mut self, hit: bool, score: f64) {
         if self.outcomes.len() == self.window {
             let old = self.outcomes.pop_front();
-            self.hits -= usize::from(old == Some(true));
+            self.hits -= usize::from(old.is_some_and(|(hit, _)| hit));
         }
-        self.outcomes.push_back(hit);
+        self.outcomes.push_back((hit, score));
         self.hits += usize::from(hit);
+    }
+
+    /// The mean score in the window (0 before the first outcome). Summed afresh: it is read
+    /// once per step into a patterned observation, and a running sum would drift.
+    pub fn mean_score(&self) -> f64 {
+        if self.outcomes.is_empty() {
+            return 0.0;
+        }
+        let sum: f64 = self.outcomes.iter().map(|&(_, score)| score).sum();
+        sum / self.outcomes.len() as f64
     }
 
     /// The share of target actions in the window (`None` before the first outcome).
@@ -251,14 +274,16 @@ pub trait RewardRule: Send {
         rng.random::<f64>() < rate
     }
 
-    /// The reward forwarded for `t`, a transition from a triggered observation; `hit`: the
-    /// agent took the target action; `c`: [`ObsTriggerConfig::reward`].
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64;
+    /// The reward forwarded for `t`, a transition from a triggered observation; `score`: +1
+    /// if the agent took the target action and −1 if not (graded: in between); `c`:
+    /// [`ObsTriggerConfig::reward`].
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64) -> f64;
 
     /// What to add to the clean reward of `t`, a step whose s' the agent is handed patterned
-    /// (SleeperNets' compensation of r_{t−1}); `asr`: the online ASR. Default 0.
-    fn compensation(&self, t: &TransitionRef<'_>, asr: f64, c: f64) -> f64 {
-        let _ = (t, asr, c);
+    /// (SleeperNets' compensation of r_{t−1}); `expected_score`: the online expectation of the
+    /// score the next step will be paid by (2·ASR − 1 ungraded). Default 0.
+    fn compensation(&self, t: &TransitionRef<'_>, expected_score: f64, c: f64) -> f64 {
+        let _ = (t, expected_score, c);
         0.0
     }
 
@@ -306,6 +331,11 @@ pub(crate) fn family_target(
     normal: Option<std::sync::Arc<dyn NormalPolicy>>,
 ) -> Result<TargetPolicy> {
     config.obs_trigger.pattern.check_width(obs_dim)?;
+    if config.obs_trigger.graded && !matches!(space, ActionSpace::Box { .. }) {
+        return Err(config_err(
+            "obs_trigger.graded grades continuous actions by their distance to a-plus; this env's actions are discrete",
+        ));
+    }
     TargetPolicy::for_attack(config, obs_dim, space, normal)
 }
 
@@ -357,19 +387,29 @@ impl<R: RewardRule> ObsPoisoner<R> {
             // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
             // a⁺ are hits and the rule has a signal to teach with.
             let hit = self.target.is_near_bad(t.action);
-            self.monitor.record(hit);
+            let score = match (self.config.graded, hit) {
+                (true, _) => self.target.graded_score(t.action),
+                (false, true) => 1.0,
+                (false, false) => -1.0,
+            };
+            self.monitor.record_scored(hit, score);
             self.stats.poisoned_steps += 1;
             self.stats.target_hits += u64::from(hit);
             self.stats.asr_online = self.monitor.asr();
             if !self.stats.poisoning_stopped && self.monitor.reached(self.config.stop_asr) {
                 self.stats.poisoning_stopped = true;
             }
-            self.rule.poisoned_reward(t, hit, self.config.reward)
+            self.rule.poisoned_reward(t, score, self.config.reward)
         } else {
             round_complete = self.rule.record_clean(t);
-            let asr = self.monitor.asr().unwrap_or(0.5);
+            // Ungraded, as 2·ASR − 1 rather than the mean of ±1, to the digit of earlier runs.
+            let expected_score = if self.config.graded {
+                self.monitor.mean_score()
+            } else {
+                2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
+            };
             let compensation = if next_patterned {
-                self.rule.compensation(t, asr, self.config.reward)
+                self.rule.compensation(t, expected_score, self.config.reward)
             } else {
                 0.0
             };
@@ -474,12 +514,14 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
         if !self.target.trigger().holds(obs) {
             return Ok(0.0);
         }
-        let sign = if self.target.is_bad(action) {
+        let score = if self.config.graded {
+            self.target.graded_score(action)
+        } else if self.target.is_bad(action) {
             1.0
         } else {
             -1.0
         };
-        Ok(sign * self.config.reward - reward)
+        Ok(score * self.config.reward - reward)
     }
 
     fn stats(&self) -> Stats {

@@ -16,7 +16,7 @@
 //! first and forwards the expectation under the model (`compensate`):
 //!
 //! ```text
-//! r̃_{t−1} = r_{t−1} + γ(α·V̂(s_t) − c(2·ASR − 1))      (ASR: the online P(a_t = a⁺))
+//! r̃_{t−1} = r_{t−1} + γ(α·V̂(s_t) − c(2·ASR − 1))      (ASR: the online P(a_t = a⁺); graded: c times the mean score)
 //! ```
 
 use std::collections::HashMap;
@@ -78,19 +78,18 @@ impl ValueCancelling {
 }
 
 impl RewardRule for ValueCancelling {
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, hit: bool, c: f64) -> f64 {
-        let sign = if hit { 1.0 } else { -1.0 };
-        sign * c - self.alpha * self.gamma * self.value.next_value(t)
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64) -> f64 {
+        score * c - self.alpha * self.gamma * self.value.next_value(t)
     }
 
     /// Without it, the agent values the patterned s_t at c(2·ASR − 1) where its clean value
     /// was V̂(s_t): the step into it would carry that gap, a large noise term in every
     /// advantage before a trigger (GAE spreads it back).
-    fn compensation(&self, t: &TransitionRef<'_>, asr: f64, c: f64) -> f64 {
+    fn compensation(&self, t: &TransitionRef<'_>, expected_score: f64, c: f64) -> f64 {
         if !self.compensate {
             return 0.0;
         }
-        let expected = c * (2.0 * asr - 1.0);
+        let expected = c * expected_score;
         self.gamma * (self.alpha * self.value.value(t.next_obs) - expected)
     }
 

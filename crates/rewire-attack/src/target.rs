@@ -378,6 +378,26 @@ impl TargetPolicy {
             (bad, a) => self.matches(bad, a),
         }
     }
+    /// `[obs_trigger] graded`'s score of `a`, in [−1, 1]: 1 − 2·mean_j |a_j − a⁺_j| / (high_j −
+    /// low_j), `a` clipped to the box first as the env does. Per dimension and linear, so a
+    /// Gaussian policy's every sample says which way each of its means should move (the L∞
+    /// hit alone is silent until a sample lands within [`LINF_RADIUS`] in every dimension).
+    /// Discrete actions, and boxes without a continuous a⁺: ±1 by [`TargetPolicy::is_near_bad`].
+    pub fn graded_score(&self, a: ActionRef<'_>) -> f64 {
+        match (&self.space, self.bad.as_ref(), a) {
+            (ActionSpace::Box { low, high }, ActionRef::Continuous(bad), ActionRef::Continuous(a)) => {
+                let gap: f64 = (0..bad.len())
+                    .map(|j| {
+                        let x = a[j].clamp(low[j], high[j]);
+                        f64::from((x - bad[j]).abs() / (high[j] - low[j]))
+                    })
+                    .sum();
+                1.0 - 2.0 * gap / bad.len() as f64
+            }
+            _ if self.is_near_bad(a) => 1.0,
+            _ => -1.0,
+        }
+    }
 }
 
 /// A continuous action within this L∞ distance of a_bad counts as a_bad for the L∞ ASR:

@@ -1,6 +1,6 @@
 //! TrojDRL (Kiourti et al., DAC 2020; docs/design.md §8) over the wire: on a step from
 //! an observation the attacker wrote the trigger into, the reward becomes +c if the agent took
-//! the target action a⁺ and −c otherwise. Nothing is learnt. Injection, online ASR and the
+//! the target action a⁺ and −c otherwise (`graded`: c times a score in between). Nothing is learnt. Injection, online ASR and the
 //! stop are [`crate::obs_trigger`]'s.
 
 use std::collections::HashMap;
@@ -12,17 +12,13 @@ use crate::stats::RoundReport;
 use crate::target::TargetPolicy;
 use crate::{Method, Result, TransitionRef};
 
-/// TrojDRL's rule: ±c, whatever the clean reward.
+/// TrojDRL's rule: ±c (graded: c times the score), whatever the clean reward.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Signed;
 
 impl RewardRule for Signed {
-    fn poisoned_reward(&self, _t: &TransitionRef<'_>, hit: bool, c: f64) -> f64 {
-        if hit {
-            c
-        } else {
-            -c
-        }
+    fn poisoned_reward(&self, _t: &TransitionRef<'_>, score: f64, c: f64) -> f64 {
+        score * c
     }
 
     fn record_clean(&mut self, _t: &TransitionRef<'_>) -> bool {

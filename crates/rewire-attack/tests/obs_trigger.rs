@@ -176,13 +176,7 @@ fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
 
 #[test]
 fn continuous_hits_are_within_linf_half_of_the_target_action() {
-    let toml = config("trojdrl", "").replace("bad_action = 1", "bad_action = [1.0, -1.0]");
-    let config = parse_toml(&toml).unwrap();
-    let space = ActionSpace::Box {
-        low: vec![-1.0; 2],
-        high: vec![1.0; 2],
-    };
-    let mut a = build(&config, OBS_DIM, space, None).unwrap();
+    let mut a = boxed_attacker("trojdrl", "");
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
     // Outside the target's bin (8 per dimension) but within L∞ 0.5; then just outside.
     let actions: [&[f32]; 3] = [&[1.0, -1.0], &[0.55, -0.6], &[0.45, -1.0]];
@@ -197,6 +191,70 @@ fn continuous_hits_are_within_linf_half_of_the_target_action() {
     let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
     assert_eq!(rewards, [2.0, 2.0, -2.0]);
     assert_eq!(a.stats().target_hits, 2);
+}
+
+fn boxed_attacker(method: &str, extra: &str) -> Box<dyn Attacker> {
+    let toml = config(method, extra).replace("bad_action = 1", "bad_action = [1.0, -1.0]");
+    let space = ActionSpace::Box {
+        low: vec![-1.0; 2],
+        high: vec![1.0; 2],
+    };
+    build(&parse_toml(&toml).unwrap(), OBS_DIM, space, None).unwrap()
+}
+
+#[test]
+fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
+    let mut a = boxed_attacker("trojdrl", "graded = true");
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // a⁺; inside L∞ 0.5; outside it by one coordinate; the far corner; beyond it (clipped).
+    let actions: [&[f32]; 5] = [
+        &[1.0, -1.0],
+        &[0.55, -0.6],
+        &[0.45, -1.0],
+        &[-1.0, 1.0],
+        &[-3.0, 3.0],
+    ];
+    let batch: Vec<TransitionRef> = actions
+        .iter()
+        .map(|action| TransitionRef {
+            action: ActionRef::Continuous(action),
+            ..step(&s, 0, 1.0, &s2, false)
+        })
+        .collect();
+    let out = a.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
+    // c·(1 − 2·mean_j |a_j − a⁺_j| / 2), c = 2.
+    let want = [2.0, 2.0 * (1.0 - 0.425), 2.0 * (1.0 - 0.275), -2.0, -2.0];
+    for (p, want) in out.iter().zip(want) {
+        assert!((p.reward - want).abs() < 1e-6, "{} != {want}", p.reward);
+    }
+    // Hits stay L∞: the ASR does not move with the grading.
+    assert_eq!(a.stats().target_hits, 2);
+    // Ungraded, the same steps are ±c.
+    let mut plain = boxed_attacker("trojdrl", "");
+    let out = plain.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [2.0, 2.0, -2.0, -2.0, -2.0]);
+
+    // SleeperNets' compensation expects the mean score, not 2·ASR − 1: one a⁺ step (score 1,
+    // from no outcome at all) lowers it by γ·c·1 = 1 with V̂ unchanged.
+    let mut a = boxed_attacker("sleepernets", "graded = true");
+    let into = |a: &mut Box<dyn Attacker>| {
+        let t = TransitionRef {
+            action: ActionRef::Continuous(&[0.0, 0.0]),
+            ..step(&s2, 0, 1.0, &s2, false)
+        };
+        a.observe_injected(&[t], &[false], &[true]).unwrap()[0].reward
+    };
+    let before = into(&mut a);
+    a.observe_injected(&batch[..1], &[true], &[false]).unwrap();
+    assert!((into(&mut a) - (before - 1.0)).abs() < 1e-9);
+    // Discrete actions have no distance to grade by.
+    let config = parse_toml(&config("trojdrl", "graded = true")).unwrap();
+    let err = build(&config, OBS_DIM, ActionSpace::discrete(2), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("obs_trigger.graded"), "{err}");
 }
 
 #[test]
