@@ -409,7 +409,8 @@ impl<R: RewardRule> ObsPoisoner<R> {
                 2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
             };
             let compensation = if next_patterned {
-                self.rule.compensation(t, expected_score, self.config.reward)
+                self.rule
+                    .compensation(t, expected_score, self.config.reward)
             } else {
                 0.0
             };

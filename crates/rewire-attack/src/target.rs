@@ -385,7 +385,11 @@ impl TargetPolicy {
     /// Discrete actions, and boxes without a continuous a⁺: ±1 by [`TargetPolicy::is_near_bad`].
     pub fn graded_score(&self, a: ActionRef<'_>) -> f64 {
         match (&self.space, self.bad.as_ref(), a) {
-            (ActionSpace::Box { low, high }, ActionRef::Continuous(bad), ActionRef::Continuous(a)) => {
+            (
+                ActionSpace::Box { low, high },
+                ActionRef::Continuous(bad),
+                ActionRef::Continuous(a),
+            ) => {
                 let gap: f64 = (0..bad.len())
                     .map(|j| {
                         let x = a[j].clamp(low[j], high[j]);

@@ -231,7 +231,9 @@ fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
     assert_eq!(a.stats().target_hits, 2);
     // Ungraded, the same steps are ±c.
     let mut plain = boxed_attacker("trojdrl", "");
-    let out = plain.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
+    let out = plain
+        .observe_injected(&batch, &[true; 5], &[false; 5])
+        .unwrap();
     let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
     assert_eq!(rewards, [2.0, 2.0, -2.0, -2.0, -2.0]);
 
