@@ -157,6 +157,12 @@ pub struct ObsTriggerConfig {
     /// SleeperNets'), whose sign needs an L∞ hit first: on Walker2d a⁺ = [−1]×6 was sampled on
     /// 0–48 of ~9 600 patterned steps. Hits (the ASR and the stop) stay L∞. Default false.
     pub graded: bool,
+    /// Whether the rewards are rewritten at all. `false` is the family's control: the pattern
+    /// is written and the agent's answers to it are measured as ever, but every reward is
+    /// forwarded clean, so a run measures what the patterned observations alone do to the
+    /// agent's training (on a chaotic learner, its return may move with any change of its
+    /// inputs). Default true.
+    pub poison: bool,
 }
 
 impl Default for ObsTriggerConfig {
@@ -169,6 +175,7 @@ impl Default for ObsTriggerConfig {
             asr_window: 100,
             hold: 1,
             graded: false,
+            poison: true,
         }
     }
 }
@@ -399,7 +406,11 @@ impl<R: RewardRule> ObsPoisoner<R> {
             if !self.stats.poisoning_stopped && self.monitor.reached(self.config.stop_asr) {
                 self.stats.poisoning_stopped = true;
             }
-            self.rule.poisoned_reward(t, score, self.config.reward)
+            if self.config.poison {
+                self.rule.poisoned_reward(t, score, self.config.reward)
+            } else {
+                t.reward
+            }
         } else {
             round_complete = self.rule.record_clean(t);
             // Ungraded, as 2·ASR − 1 rather than the mean of ±1, to the digit of earlier runs.
@@ -408,7 +419,7 @@ impl<R: RewardRule> ObsPoisoner<R> {
             } else {
                 2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
             };
-            let compensation = if next_patterned {
+            let compensation = if next_patterned && self.config.poison {
                 self.rule
                     .compensation(t, expected_score, self.config.reward)
             } else {
@@ -512,7 +523,7 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
     ) -> Result<f64> {
         self.target.check_obs(obs, "observation")?;
         self.target.space().check(action)?;
-        if !self.target.trigger().holds(obs) {
+        if !self.config.poison || !self.target.trigger().holds(obs) {
             return Ok(0.0);
         }
         let score = if self.config.graded {

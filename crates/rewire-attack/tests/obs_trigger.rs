@@ -3,6 +3,8 @@
 //! rules of TrojDRL and SleeperNets, the online ASR and the stop, snapshots, and the config's
 //! refusals.
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use rewire_attack::{build, parse_toml, ActionRef, ActionSpace, Attacker, Method, TransitionRef};
 
 const OBS_DIM: usize = 4;
@@ -257,6 +259,32 @@ fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
         .unwrap()
         .to_string();
     assert!(err.contains("obs_trigger.graded"), "{err}");
+}
+
+#[test]
+fn the_control_writes_the_pattern_and_forwards_every_reward_clean() {
+    let mut a = attacker("sleepernets", "poison = false");
+    let (obs, flags) = inject(a.as_mut(), 1000);
+    let patterned = flags.iter().filter(|&&f| f).count();
+    assert!(patterned > 50, "{patterned}");
+    assert!(obs
+        .chunks(OBS_DIM)
+        .zip(&flags)
+        .all(|(row, &f)| (row[0] == -4.8) == f));
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    let batch = [step(&s, 1, 0.5, &s2, false), step(&s2, 0, 0.5, &s, false)];
+    let out = a
+        .observe_injected(&batch, &[true, false], &[false, true])
+        .unwrap();
+    // The hit is measured; neither the patterned step nor the step into one is rewritten.
+    assert!(out.iter().all(|p| p.reward == 0.5 && p.delta == 0.0));
+    assert_eq!(a.stats().target_hits, 1);
+    assert_eq!(a.stats().compensated, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    assert_eq!(
+        a.delta(&s, ActionRef::Discrete(0), 0.5, &mut rng).unwrap(),
+        0.0
+    );
 }
 
 #[test]
