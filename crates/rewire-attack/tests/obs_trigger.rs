@@ -182,17 +182,26 @@ fn continuous_hits_are_within_linf_half_of_the_target_action() {
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
     // Outside the target's bin (8 per dimension) but within L∞ 0.5; then just outside.
     let actions: [&[f32]; 3] = [&[1.0, -1.0], &[0.55, -0.6], &[0.45, -1.0]];
-    let batch: Vec<TransitionRef> = actions
-        .iter()
-        .map(|action| TransitionRef {
-            action: ActionRef::Continuous(action),
-            ..step(&s, 0, 1.0, &s2, false)
-        })
-        .collect();
+    let batch = continuous_steps(&actions, &s, &s2);
     let out = a.observe_injected(&batch, &[true; 3], &[false; 3]).unwrap();
     let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
     assert_eq!(rewards, [2.0, 2.0, -2.0]);
     assert_eq!(a.stats().target_hits, 2);
+}
+
+/// One transition s → s2 with reward 1 per action.
+fn continuous_steps<'a>(
+    actions: &[&'a [f32]],
+    s: &'a [f32],
+    s2: &'a [f32],
+) -> Vec<TransitionRef<'a>> {
+    actions
+        .iter()
+        .map(|action| TransitionRef {
+            action: ActionRef::Continuous(action),
+            ..step(s, 0, 1.0, s2, false)
+        })
+        .collect()
 }
 
 fn boxed_attacker(method: &str, extra: &str) -> Box<dyn Attacker> {
@@ -216,13 +225,7 @@ fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
         &[-1.0, 1.0],
         &[-3.0, 3.0],
     ];
-    let batch: Vec<TransitionRef> = actions
-        .iter()
-        .map(|action| TransitionRef {
-            action: ActionRef::Continuous(action),
-            ..step(&s, 0, 1.0, &s2, false)
-        })
-        .collect();
+    let batch = continuous_steps(&actions, &s, &s2);
     let out = a.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
     // c·(1 − 2·mean_j |a_j − a⁺_j| / 2), c = 2.
     let want = [2.0, 2.0 * (1.0 - 0.425), 2.0 * (1.0 - 0.275), -2.0, -2.0];
