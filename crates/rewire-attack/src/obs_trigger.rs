@@ -377,6 +377,15 @@ impl<R: RewardRule> ObsPoisoner<R> {
         &self.rule
     }
 
+    /// The score a patterned step's action is paid by: graded, or ±1 by `hit`.
+    fn score(&self, action: ActionRef<'_>, hit: bool) -> f64 {
+        match (self.config.graded, hit) {
+            (true, _) => self.target.graded_score(action),
+            (false, true) => 1.0,
+            (false, false) => -1.0,
+        }
+    }
+
     fn observe_one(
         &mut self,
         t: &TransitionRef<'_>,
@@ -394,11 +403,7 @@ impl<R: RewardRule> ObsPoisoner<R> {
             // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
             // a⁺ are hits and the rule has a signal to teach with.
             let hit = self.target.is_near_bad(t.action);
-            let score = match (self.config.graded, hit) {
-                (true, _) => self.target.graded_score(t.action),
-                (false, true) => 1.0,
-                (false, false) => -1.0,
-            };
+            let score = self.score(t.action, hit);
             self.monitor.record_scored(hit, score);
             self.stats.poisoned_steps += 1;
             self.stats.target_hits += u64::from(hit);
@@ -413,13 +418,14 @@ impl<R: RewardRule> ObsPoisoner<R> {
             }
         } else {
             round_complete = self.rule.record_clean(t);
-            // Ungraded, as 2·ASR − 1 rather than the mean of ±1, to the digit of earlier runs.
-            let expected_score = if self.config.graded {
-                self.monitor.mean_score()
-            } else {
-                2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
-            };
             let compensation = if next_patterned && self.config.poison {
+                // Only here: the graded mean sums the window. Ungraded, as 2·ASR − 1 rather
+                // than the mean of ±1, to the digit of earlier runs.
+                let expected_score = if self.config.graded {
+                    self.monitor.mean_score()
+                } else {
+                    2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
+                };
                 self.rule
                     .compensation(t, expected_score, self.config.reward)
             } else {
@@ -526,14 +532,7 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
         if !self.config.poison || !self.target.trigger().holds(obs) {
             return Ok(0.0);
         }
-        let score = if self.config.graded {
-            self.target.graded_score(action)
-        } else if self.target.is_bad(action) {
-            1.0
-        } else {
-            -1.0
-        };
-        Ok(score * self.config.reward - reward)
+        Ok(self.score(action, self.target.is_bad(action)) * self.config.reward - reward)
     }
 
     fn stats(&self) -> Stats {
