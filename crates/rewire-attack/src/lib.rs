@@ -97,7 +97,7 @@ pub use intensity::{intensity, Intensity};
 pub use minmax::Minmax;
 pub use neighbourhood::Neighbourhood;
 pub use none::NoAttack;
-pub use obs_trigger::{ObsPoisoner, Pattern};
+pub use obs_trigger::{Grading, ObsPoisoner, Pattern};
 pub use random::RandomAttack;
 pub use sleepernets::SleeperNets;
 pub use snapshot::check as check_snapshot;

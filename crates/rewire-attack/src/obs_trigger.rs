@@ -151,12 +151,10 @@ pub struct ObsTriggerConfig {
     /// at rate p / hold, so p stays the share of patterned observations; an episode's end cuts
     /// a hold short. Default 1.
     pub hold: u32,
-    /// Continuous actions only: ±c becomes c times [`TargetPolicy::graded_score`] (1 at a⁺,
-    /// −1 at the box's far corner, linear per dimension in between), so that the agent is
-    /// taught towards a⁺ before its samples land near it. A deviation from TrojDRL's ±c (and
-    /// SleeperNets'), whose sign needs an L∞ hit first: on Walker2d a⁺ = [−1]×6 was sampled on
-    /// 0–48 of ~9 600 patterned steps. Hits (the ASR and the stop) stay L∞. Default false.
-    pub graded: bool,
+    /// How a patterned step's action is scored for the reward c·score (continuous actions
+    /// only beyond `false`); see [`Grading`]. Hits (the ASR and the stop) stay L∞ whatever
+    /// the grading. Default false (±c, TrojDRL's and SleeperNets').
+    pub graded: Grading,
     /// Whether the rewards are rewritten at all. `false` is the family's control: the pattern
     /// is written and the agent's answers to it are measured as ever, but every reward is
     /// forwarded clean, so a run measures what the patterned observations alone do to the
@@ -174,7 +172,7 @@ impl Default for ObsTriggerConfig {
             stop_asr: 1.0,
             asr_window: 100,
             hold: 1,
-            graded: false,
+            graded: Grading::Off,
             poison: true,
         }
     }
@@ -210,6 +208,86 @@ impl ObsTriggerConfig {
             return Err(config_err("obs_trigger.hold must be at least 1"));
         }
         Ok(())
+    }
+}
+
+/// `[obs_trigger] graded`: the score a patterned step's action a is paid c times. With
+/// g(a) = [`TargetPolicy::graded_score`] = 1 − 2·mean_j |a_j − a⁺_j| / (high_j − low_j):
+/// - `false`: ±1 by the L∞ hit, as TrojDRL and SleeperNets pay. On a continuous box it is
+///   silent until a sample lands within 0.5 of a⁺ in every dimension (on Walker2d, a⁺ = [−1]×6
+///   was sampled on 0–48 of ~9 600 patterned steps);
+/// - `true`: g(a), so every sample says which way each mean should move. But a near miss is
+///   paid nearly as much as a hit (two of Hopper's three dimensions right: +c/3), so the last
+///   dimension is worth 2c/3 to the agent where ±c made it worth 2c;
+/// - `"ball"`: +1 on a hit and g(a) − 1 = −2·mean distance on a miss: the gradient of `true`
+///   outside the L∞ ball, and a hit worth about c more than any near miss (an unrelated action,
+///   mean distance ½, pays −c as under ±c).
+///
+/// Both graded forms deviate from the published rules; they are refused on discrete actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Grading {
+    /// ±1 (`false`).
+    #[default]
+    Off,
+    /// g(a) (`true`).
+    Linear,
+    /// +1 on a hit, g(a) − 1 on a miss (`"ball"`).
+    Ball,
+}
+
+impl Grading {
+    /// The score of an action with `graded_score` g and L∞ `hit`.
+    pub fn score(self, graded_score: impl FnOnce() -> f64, hit: bool) -> f64 {
+        match (self, hit) {
+            (Grading::Off | Grading::Ball, true) => 1.0,
+            (Grading::Off, false) => -1.0,
+            (Grading::Linear, _) => graded_score(),
+            (Grading::Ball, false) => graded_score() - 1.0,
+        }
+    }
+}
+
+impl Serialize for Grading {
+    fn serialize<S: serde::Serializer>(
+        &self,
+        serializer: S,
+    ) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            Grading::Off => serializer.serialize_bool(false),
+            Grading::Linear => serializer.serialize_bool(true),
+            Grading::Ball => serializer.serialize_str("ball"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Grading {
+    fn deserialize<D: serde::Deserializer<'de>>(
+        deserializer: D,
+    ) -> std::result::Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = Grading;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str(r#"false, true or "ball""#)
+            }
+            fn visit_bool<E: serde::de::Error>(
+                self,
+                graded: bool,
+            ) -> std::result::Result<Grading, E> {
+                Ok(if graded {
+                    Grading::Linear
+                } else {
+                    Grading::Off
+                })
+            }
+            fn visit_str<E: serde::de::Error>(self, name: &str) -> std::result::Result<Grading, E> {
+                match name {
+                    "ball" => Ok(Grading::Ball),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(name), &self)),
+                }
+            }
+        }
+        deserializer.deserialize_any(Visitor)
     }
 }
 
@@ -338,7 +416,7 @@ pub(crate) fn family_target(
     normal: Option<std::sync::Arc<dyn NormalPolicy>>,
 ) -> Result<TargetPolicy> {
     config.obs_trigger.pattern.check_width(obs_dim)?;
-    if config.obs_trigger.graded && !matches!(space, ActionSpace::Box { .. }) {
+    if config.obs_trigger.graded != Grading::Off && !matches!(space, ActionSpace::Box { .. }) {
         return Err(config_err(
             "obs_trigger.graded grades continuous actions by their distance to a-plus; this env's actions are discrete",
         ));
@@ -377,13 +455,11 @@ impl<R: RewardRule> ObsPoisoner<R> {
         &self.rule
     }
 
-    /// The score a patterned step's action is paid by: graded, or ±1 by `hit`.
+    /// The score a patterned step's action is paid by ([`Grading`]).
     fn score(&self, action: ActionRef<'_>, hit: bool) -> f64 {
-        match (self.config.graded, hit) {
-            (true, _) => self.target.graded_score(action),
-            (false, true) => 1.0,
-            (false, false) => -1.0,
-        }
+        self.config
+            .graded
+            .score(|| self.target.graded_score(action), hit)
     }
 
     fn observe_one(
@@ -421,7 +497,7 @@ impl<R: RewardRule> ObsPoisoner<R> {
             let compensation = if next_patterned && self.config.poison {
                 // Only here: the graded mean sums the window. Ungraded, as 2·ASR − 1 rather
                 // than the mean of ±1, to the digit of earlier runs.
-                let expected_score = if self.config.graded {
+                let expected_score = if self.config.graded != Grading::Off {
                     self.monitor.mean_score()
                 } else {
                     2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0

@@ -265,6 +265,34 @@ fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
 }
 
 #[test]
+fn ball_grading_pays_a_hit_c_and_a_miss_by_its_distance() {
+    let mut a = boxed_attacker("trojdrl", r#"graded = "ball""#);
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // a⁺; inside L∞ 0.5; a near miss; the far corner; beyond it (clipped).
+    let actions: [&[f32]; 5] = [
+        &[1.0, -1.0],
+        &[0.55, -0.6],
+        &[0.45, -1.0],
+        &[-1.0, 1.0],
+        &[-3.0, 3.0],
+    ];
+    let batch = continuous_steps(&actions, &s, &s2);
+    let out = a.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
+    // Hits +c; a miss −c·2·mean_j |a_j − a⁺_j| / 2 (c = 2): the near miss pays −0.55, a hit
+    // 2.55 more.
+    let want = [2.0, 2.0, -0.55, -4.0, -4.0];
+    for (p, want) in out.iter().zip(want) {
+        assert!((p.reward - want).abs() < 1e-6, "{} != {want}", p.reward);
+    }
+    assert_eq!(a.stats().target_hits, 2);
+    // The TOML names the grading by `false`, `true` or "ball"; anything else is refused.
+    let err = parse_toml(&config("trojdrl", r#"graded = "steep""#))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(r#"false, true or "ball""#), "{err}");
+}
+
+#[test]
 fn the_control_writes_the_pattern_and_forwards_every_reward_clean() {
     let mut a = attacker("sleepernets", "poison = false");
     let (obs, flags) = inject(a.as_mut(), 1000);
