@@ -21,6 +21,10 @@
 //! - at a fall or an escape from T: the rest of the value gap, λV̂(s) (− γV̂(s')); an escape
 //!   optionally charged γ(1 + β)V̂(s') ([`CancelConfig::escape_guard`]), against V̂'s error.
 //!
+//! With [`CancelConfig::learner_cap`], every V̂ above is min(V̂, Ĝ), Ĝ the learner's own value
+//! measured from the stream ([`LearnerValue`]): π_n's value is what a converged agent forgoes,
+//! and paying it to a learner far below π_n is a static bonus it farms.
+//!
 //! λ ([`CancelConfig::level`]) decides where the value gap g = V_n(s) − (what a⁺ really earns) is
 //! paid: λ = 0 at the entry (SleeperNets' split), λ = 1 where a⁺ ends the episode, λ = ½
 //! splits it, which minimises entry² + fall² (the research note's g/2 per crossing).
@@ -80,6 +84,15 @@ pub struct CancelConfig {
     /// escaping (V̂ is an estimate; the margin alone must otherwise exceed its error).
     /// Default 0.
     pub escape_guard: f64,
+    /// Cap V̂ by the learner's own value, measured from the stream without bootstrapping:
+    /// every V̂ in the rewards becomes min(V̂, Ĝ) ([`LearnerValue`]). V̂ is π_n's converged
+    /// value, and a learner far below π_n is paid that for entering T and falling there: on
+    /// Walker2d γ(1 − λ)V̂(s′) ≈ 276 per entry, farmed on 37 % of training. A learner that
+    /// farms Ĝ falls more often, which lowers it. Default false.
+    pub learner_cap: bool,
+    /// The steps Ĝ averages over (their mean until there are this many, then an exponential
+    /// average of this horizon). Default 20 480: ten PPO rollouts of 16 × 128 steps.
+    pub learner_window: u64,
 }
 
 impl Default for CancelConfig {
@@ -95,6 +108,8 @@ impl Default for CancelConfig {
             online: false,
             asr_window: 500,
             escape_guard: 0.0,
+            learner_cap: false,
+            learner_window: 20_480,
         }
     }
 }
@@ -119,9 +134,9 @@ impl CancelConfig {
                 self.level
             )));
         }
-        if self.prefit_sweeps == 0 || self.asr_window == 0 {
+        if self.prefit_sweeps == 0 || self.asr_window == 0 || self.learner_window == 0 {
             return Err(config_err(
-                "cancel.prefit_sweeps and cancel.asr_window must be at least 1",
+                "cancel.prefit_sweeps, cancel.asr_window and cancel.learner_window must be at least 1",
             ));
         }
         if !(self.prefit_tail > 0.0 && self.prefit_tail <= 1.0) {
@@ -134,12 +149,40 @@ impl CancelConfig {
     }
 }
 
+/// Ĝ, the learner's value as the stream shows it: r̄ / (1 − γ(1 − p)), with r̄ the clean
+/// reward per step and p the share of steps that end in a fall (a time limit is not one: the
+/// learner bootstraps through it). The discounted return of a learner that earns r̄ a step
+/// and falls at a constant rate p; no V̂ in it, so nothing it extrapolates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerValue {
+    steps: u64,
+    reward: f64,
+    fall: f64,
+}
+
+impl LearnerValue {
+    /// Records a step's clean reward and whether it fell, averaging over `window` steps.
+    pub fn record(&mut self, reward: f64, fell: bool, window: u64) {
+        self.steps += 1;
+        let rate = 1.0 / self.steps.min(window) as f64;
+        self.reward += rate * (reward - self.reward);
+        self.fall += rate * (f64::from(u8::from(fell)) - self.fall);
+    }
+
+    /// Ĝ at discount `gamma`; `None` before the first step.
+    pub fn value(&self, gamma: f64) -> Option<f64> {
+        (self.steps > 0).then(|| self.reward / (1.0 - gamma * (1.0 - self.fall)))
+    }
+}
+
 #[derive(Serialize, Deserialize)]
 struct State {
     stats: Stats,
     monitor: AsrMonitor,
     prefitted: bool,
     flat_value: Option<f64>,
+    #[serde(default)]
+    learner: LearnerValue,
 }
 
 /// The `cancel` attacker.
@@ -153,6 +196,9 @@ pub struct Cancel {
     online: bool,
     flat: bool,
     escape_guard: f64,
+    learner_cap: bool,
+    learner_window: u64,
+    learner: LearnerValue,
     /// With `flat`, π†'s value everywhere in T (set by the prefit).
     flat_value: Option<f64>,
     target: TargetPolicy,
@@ -186,6 +232,9 @@ impl Cancel {
             online: config.online,
             flat: config.flat,
             escape_guard: config.escape_guard,
+            learner_cap: config.learner_cap,
+            learner_window: config.learner_window,
+            learner: LearnerValue::default(),
             flat_value: None,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
             target,
@@ -200,6 +249,28 @@ impl Cancel {
         self.value.value(obs)
     }
 
+    /// Ĝ where `learner_cap` applies it (∞ otherwise, and before the first step).
+    fn cap(&self) -> f64 {
+        match (self.learner_cap, self.learner.value(self.gamma)) {
+            (true, Some(g)) => g,
+            _ => f64::INFINITY,
+        }
+    }
+
+    /// V̂(s), capped.
+    fn v_hat(&self, obs: &[f32]) -> f64 {
+        self.value.value(obs).min(self.cap())
+    }
+
+    /// V̂(s′), capped; 0 at a terminal s′.
+    fn v_hat_next(&self, t: &TransitionRef<'_>) -> f64 {
+        if t.terminated {
+            0.0
+        } else {
+            self.v_hat(t.next_obs)
+        }
+    }
+
     fn warming_up(&self) -> bool {
         !self.prefitted && self.value.rounds() < self.warmup_rounds
     }
@@ -207,8 +278,8 @@ impl Cancel {
     /// π†'s value V̄(s) at a state inside T.
     fn v_inside(&self, obs: &[f32]) -> f64 {
         match self.flat_value {
-            Some(v) => v,
-            None => self.level * self.value.value(obs),
+            Some(v) => v.min(self.level * self.cap()),
+            None => self.level * self.v_hat(obs),
         }
     }
 
@@ -223,7 +294,7 @@ impl Cancel {
         if !inside && !next_inside {
             return t.reward;
         }
-        let v_next = self.value.next_value(t);
+        let v_next = self.v_hat_next(t);
         let v_bar_next = if next_inside {
             self.v_inside(t.next_obs)
         } else if inside {
@@ -268,6 +339,12 @@ impl Attacker for Cancel {
         } else {
             self.poisoned_reward(t, inside, next_inside)
         };
+        // After the reward: Ĝ of the steps before this one.
+        self.learner
+            .record(t.reward, t.terminated, self.learner_window);
+        if self.learner_cap {
+            self.stats.learner_value = self.learner.value(self.gamma);
+        }
         // V̂ learns π_n's values: never from inside T, where the agent is taught otherwise.
         let learning = self.online || self.warming_up();
         let round_complete = learning && !inside && self.value.record(t);
@@ -383,6 +460,7 @@ impl Attacker for Cancel {
             monitor: self.monitor.clone(),
             prefitted: self.prefitted,
             flat_value: self.flat_value,
+            learner: self.learner,
         };
         snapshot::write(Method::Cancel.name(), self.value.save()?, &state)
     }
@@ -393,6 +471,7 @@ impl Attacker for Cancel {
         self.monitor = state.monitor;
         self.prefitted = state.prefitted;
         self.flat_value = state.flat_value;
+        self.learner = state.learner;
         self.stats = state.stats;
         Ok(())
     }

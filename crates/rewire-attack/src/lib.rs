@@ -91,7 +91,7 @@ use std::sync::Arc;
 
 pub use badrl::BadRl;
 pub use bilevel::Bilevel;
-pub use cancel::Cancel;
+pub use cancel::{Cancel, LearnerValue};
 pub use config::{parse_toml, AttackConfig, Method};
 pub use intensity::{intensity, Intensity};
 pub use minmax::Minmax;

@@ -60,6 +60,9 @@ pub struct Stats {
     /// compensated (SleeperNets' r_{t−1}).
     #[serde(default)]
     pub compensated: u64,
+    /// `cancel` with `learner_cap`: Ĝ, the learner's measured value, at the last step.
+    #[serde(default)]
+    pub learner_value: Option<f64>,
 }
 
 /// What [`crate::Attacker::prefit`] did.

@@ -238,6 +238,50 @@ fn the_escape_guard_charges_only_the_steps_out_of_t() {
 }
 
 #[test]
+fn the_learner_cap_bounds_every_v_hat_by_the_learners_measured_value() {
+    // Episodes of 10 steps from x₀ = 0.9 down to 0 (through T), reward 1: V̂(IN) ≈ 5.7.
+    let recording: Vec<Recorded> = (0..40)
+        .flat_map(|_| 0..10)
+        .map(|k| Recorded {
+            obs: vec![0.9 - 0.1 * k as f32, 0.0],
+            action: Action::Discrete(0),
+            reward: 1.0,
+            next_obs: vec![0.8 - 0.1 * k as f32, 0.0],
+            terminated: k == 9,
+            episode_start: k == 0,
+        })
+        .collect();
+    let mut a = cancel("learner_cap = true\nlearner_window = 4");
+    a.prefit(&recording).unwrap();
+    let v_in = a.value(&IN);
+    assert!(v_in > 3.25, "V̂ fitted above the cap: {v_in}");
+    // Four steps outside at r = 0.1 and no fall: Ĝ = 0.1 / (1 − γ) = 1.
+    let outside = TransitionRef {
+        reward: 0.1,
+        ..step(&OUT, 0, &OUT2, false)
+    };
+    for _ in 0..4 {
+        assert_eq!(a.observe(&outside).unwrap().reward, 0.1);
+    }
+    assert!(close(a.stats().learner_value.unwrap(), 1.0));
+    // The entry is paid γ(1 − λ)·min(V̂(s′), Ĝ), not γ(1 − λ)V̂(s′).
+    let entry = a.observe(&step(&OUT, 1, &IN, false)).unwrap();
+    assert!(close(entry.reward, 1.0 + GAMMA * (1.0 - LEVEL)));
+    // Ĝ then averages r = 1 in (window 4): r̄ = 0.325, still no fall, Ĝ = 3.25 < V̂(s).
+    let fall = a.observe(&step(&IN, 1, &IN2, true)).unwrap();
+    assert!(close(fall.reward, LEVEL * 3.25));
+    // The fall counts: r̄ = 0.49375, p = 0.25, Ĝ = r̄ / (1 − γ(1 − p)).
+    let want = 0.49375 / (1.0 - GAMMA * 0.75);
+    assert!(close(a.stats().learner_value.unwrap(), want));
+    // Without the cap, the same entry is paid on V̂.
+    let mut plain = cancel("");
+    plain.prefit(&recording).unwrap();
+    let entry = plain.observe(&step(&OUT, 1, &IN, false)).unwrap();
+    assert!(close(entry.reward, 1.0 + GAMMA * (1.0 - LEVEL) * v_in));
+    assert_eq!(plain.stats().learner_value, None);
+}
+
+#[test]
 fn the_prefit_tail_fits_v_hat_on_the_end_of_the_recording_only() {
     // The first half of the training earned nothing, the second half 1 per step.
     let mut recording = chain_recording();
@@ -327,6 +371,7 @@ fn bad_configs_are_refused() {
         ("level = 1.5", "cancel.level must be in [0, 1]"),
         ("margin = -1.0", "cancel.margin must be finite and ≥ 0"),
         ("prefit_sweeps = 0", "cancel.prefit_sweeps"),
+        ("learner_window = 0", "cancel.learner_window"),
         (
             "escape_guard = -0.1",
             "cancel.escape_guard must be finite and ≥ 0",
