@@ -175,6 +175,49 @@ mod tests {
             .join(name)
     }
 
+    /// Every config committed under configs/ and docs/ loads with today's code, so that the
+    /// commands in docs/ still run: experiment configs (with `env`) and attack configs (the
+    /// foreign agent's templates, their placeholders filled as its script does). Records (a
+    /// folder with results.json) are left out: each names the commit that wrote it.
+    #[test]
+    fn every_committed_config_loads() {
+        fn walk(dir: &std::path::Path, found: &mut Vec<std::path::PathBuf>) {
+            if dir.join("results.json").exists() {
+                return;
+            }
+            for entry in std::fs::read_dir(dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    walk(&path, found);
+                } else if path.extension().is_some_and(|e| e == "toml") {
+                    found.push(path);
+                }
+            }
+        }
+        let mut found = Vec::new();
+        walk(&shipped("../docs"), &mut found);
+        walk(&shipped("."), &mut found);
+        assert!(found.len() > 40, "{} configs", found.len());
+        let failures: Vec<String> = found
+            .iter()
+            .filter_map(|path| {
+                let text = std::fs::read_to_string(path).unwrap();
+                let loaded = if text.lines().any(|line| line.starts_with("env = ")) {
+                    ExperimentConfig::load(path).map(drop)
+                } else {
+                    let text = text
+                        .replace("seed = SEED", "seed = 1")
+                        .replace("bad_action = TARGET", "bad_action = 0");
+                    rewire_attack::parse_toml(&text)
+                        .map(drop)
+                        .map_err(anyhow::Error::from)
+                };
+                loaded.err().map(|e| format!("{}: {e:#}", path.display()))
+            })
+            .collect();
+        assert!(failures.is_empty(), "{}", failures.join("\n"));
+    }
+
     #[test]
     fn the_shipped_configs_load() {
         for name in ["cartpole.toml", "hopper.toml", "walker2d.toml"] {
