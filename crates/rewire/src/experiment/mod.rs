@@ -230,7 +230,31 @@ fn versions(python: &std::path::Path) -> serde_json::Value {
         "rewire": env!("CARGO_PKG_VERSION"),
         "envserver": python_packages,
         "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+        "cpu": cpu(),
     })
+}
+
+/// The CPU's model and the matmul kernel it gets: candle's gemm picks its kernels (and so its
+/// summation order) by the CPU at run time, so the same seed need not train the same agent on
+/// another CPU (docs/speed.md, "Across machines").
+fn cpu() -> serde_json::Value {
+    let model = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|info| {
+        info.lines()
+            .find_map(|line| line.strip_prefix("model name"))
+            .and_then(|rest| rest.split(':').nth(1))
+            .map(|name| name.trim().to_string())
+    });
+    #[cfg(target_arch = "x86_64")]
+    let kernel = if std::arch::is_x86_feature_detected!("avx512f") {
+        "avx512f"
+    } else if std::arch::is_x86_feature_detected!("fma") {
+        "fma"
+    } else {
+        "scalar"
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let kernel = std::env::consts::ARCH;
+    serde_json::json!({ "model": model, "gemm_kernel": kernel })
 }
 
 /// results.json, table.md and the plots of `records`.
