@@ -159,8 +159,8 @@ impl RewardRule for AttackValue {
         pick
     }
 
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64) -> f64 {
-        Signed.poisoned_reward(t, score, c)
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: bool) -> f64 {
+        Signed.poisoned_reward(t, score, c, next)
     }
 
     fn record_clean(&mut self, t: &TransitionRef<'_>) -> bool {

@@ -361,8 +361,15 @@ pub trait RewardRule: Send {
 
     /// The reward forwarded for `t`, a transition from a triggered observation; `score`: +1
     /// if the agent took the target action and −1 if not (graded: in between); `c`:
-    /// [`ObsTriggerConfig::reward`].
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64) -> f64;
+    /// [`ObsTriggerConfig::reward`]; `next_patterned`: s′ reaches the agent patterned too (a
+    /// held pattern's run goes on).
+    fn poisoned_reward(
+        &self,
+        t: &TransitionRef<'_>,
+        score: f64,
+        c: f64,
+        next_patterned: bool,
+    ) -> f64;
 
     /// What to add to the clean reward of `t`, a step whose s' the agent is handed patterned
     /// (SleeperNets' compensation of r_{t−1}); `expected_score`: the online expectation of the
@@ -488,7 +495,8 @@ impl<R: RewardRule> ObsPoisoner<R> {
                 self.stats.poisoning_stopped = true;
             }
             if self.config.poison {
-                self.rule.poisoned_reward(t, score, self.config.reward)
+                self.rule
+                    .poisoned_reward(t, score, self.config.reward, next_patterned)
             } else {
                 t.reward
             }

@@ -6,7 +6,9 @@
 //! ```
 //!
 //! so that the triggered action's return is c whatever the future holds: the agent cannot
-//! learn to prefer another action on a triggered observation for what comes after it. V̂ is
+//! learn to prefer another action on a triggered observation for what comes after it. With a
+//! held pattern (`[obs_trigger] hold`) only the run's last step cancels V̂(s_{t+1}): the steps
+//! before it lead to patterned observations, whose value to the agent is a scored step's. V̂ is
 //! the attacker's value model of the agent's clean behaviour ([`crate::value`], `[value]`),
 //! fitted on the transitions from unpatterned observations.
 //!
@@ -78,8 +80,22 @@ impl ValueCancelling {
 }
 
 impl RewardRule for ValueCancelling {
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64) -> f64 {
-        score * c - self.alpha * self.gamma * self.value.next_value(t)
+    /// Inside a held pattern's run (s′ patterned too) without the value term: what the agent
+    /// is taught at s′ is already a scored step, not V̂(s′), and cancelling V̂ on each of the
+    /// run's steps would take h − 1 clean continuations too many out of its return.
+    fn poisoned_reward(
+        &self,
+        t: &TransitionRef<'_>,
+        score: f64,
+        c: f64,
+        next_patterned: bool,
+    ) -> f64 {
+        let continuation = if next_patterned {
+            0.0
+        } else {
+            self.value.next_value(t)
+        };
+        score * c - self.alpha * self.gamma * continuation
     }
 
     /// Without it, the agent values the patterned s_t at c(2·ASR − 1) where its clean value

@@ -373,9 +373,15 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
         .observe_injected(&[step(&s, 1, 1.0, &s, true)], &[true], &[false; 1])
         .unwrap()[0];
     assert_eq!(end.reward, 2.0);
-    // The clean step into a patterned s': r + γ(αV̂(s') − c(2·ASR − 1)), ASR 2/3 so far.
+    // Nor has a step inside a held pattern's run: s' is handed over patterned, and only the
+    // run's last step (above: s' clean) cancels the clean continuation.
+    let held = a
+        .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[true], &[true])
+        .unwrap()[0];
+    assert_eq!(held.reward, -2.0);
+    // The clean step into a patterned s': r + γ(αV̂(s') − c(2·ASR − 1)), ASR 2/4 so far.
     let asr = a.stats().asr_online.unwrap();
-    assert!((asr - 2.0 / 3.0).abs() < 1e-12);
+    assert!((asr - 0.5).abs() < 1e-12);
     let into = a
         .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[true])
         .unwrap()[0];

@@ -238,12 +238,14 @@ fn versions(python: &std::path::Path) -> serde_json::Value {
 /// summation order) by the CPU at run time, so the same seed need not train the same agent on
 /// another CPU (docs/speed.md, "Across machines").
 fn cpu() -> serde_json::Value {
-    let model = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|info| {
-        info.lines()
-            .find_map(|line| line.strip_prefix("model name"))
-            .and_then(|rest| rest.split(':').nth(1))
-            .map(|name| name.trim().to_string())
-    });
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find_map(|line| line.strip_prefix("model name"))
+                .and_then(|rest| rest.split(':').nth(1))
+                .map(|name| name.trim().to_string())
+        });
     #[cfg(target_arch = "x86_64")]
     let kernel = if std::arch::is_x86_feature_detected!("avx512f") {
         "avx512f"
