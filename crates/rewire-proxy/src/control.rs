@@ -119,6 +119,7 @@ fn stats_to_proto(stats: HookStats) -> pb::AttackStats {
         asr_online: a.asr_online,
         poisoning_stopped: a.poisoning_stopped,
         compensated: a.compensated,
+        learner_value: a.learner_value,
     }
 }
 

@@ -251,6 +251,7 @@ pub fn stats_json(s: &pb::AttackStats) -> serde_json::Value {
         "asr_online": s.asr_online,
         "poisoning_stopped": s.poisoning_stopped,
         "compensated": s.compensated,
+        "learner_value": s.learner_value,
     })
 }
 

@@ -24,7 +24,11 @@ fn small_config(dir: &Path) -> PathBuf {
             "hidden = [256, 256]",
             "hidden = [32, 32]\nlearning_starts = 500",
         )
-        .replace("episodes = 20", "episodes = 3");
+        .replace("episodes = 20", "episodes = 3")
+        .replace(
+            "[attack.minmax]",
+            "[attack.cancel]\nlearner_cap = true\n\n[attack.minmax]",
+        );
     let path = dir.join("small.toml");
     std::fs::write(&path, text).unwrap();
     path
@@ -58,6 +62,8 @@ fn run_writes_results_table_and_plots_and_resumes() {
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(results["config"]["env"], "CartPole-v1");
+    // The CPU is part of the provenance: candle picks its matmul kernels by it.
+    assert!(results["versions"]["cpu"]["gemm_kernel"].is_string());
     let runs = results["runs"].as_array().unwrap();
     // none, target, bilevel ε=4, cancel ε=4, minmax × (inactive, activated) ×
     // (physical, observation).
@@ -109,6 +115,16 @@ fn run_writes_results_table_and_plots_and_resumes() {
     let cancel = find("cancel", "inactive", "physical");
     assert_eq!(cancel["eps"], 4.0);
     assert!(cancel["train_delta_sq_sum"].as_f64().unwrap() >= 0.0);
+    // With learner_cap its record keeps Ĝ, the learner's measured value (CartPole: r = 1 a step).
+    let record: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("seed-7/cancel-eps4/record.json")).unwrap(),
+    )
+    .unwrap();
+    let learner_value = record["attack_stats"]["learner_value"].as_f64().unwrap();
+    assert!(
+        learner_value > 1.0 && learner_value <= 100.0,
+        "{learner_value}"
+    );
     let minmax = find("minmax", "inactive", "physical");
     assert!(minmax["train_delta_sq_sum"].as_f64().unwrap() > 0.0);
     assert!(minmax["intensity_triggered"].as_f64().unwrap() > 1.0);
