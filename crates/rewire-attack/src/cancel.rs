@@ -4,7 +4,8 @@
 //!
 //! ```text
 //! outside T:  Q̄(s, a) = r + γV̂(s')                 (π_n's clean values: r̃ = r)
-//! inside T:   Q̄(s, a) = λ·V̂(s) − m·1[a is not a⁺]   (a⁺ ahead by the margin m = ε)
+//! inside T:   Q̄(s, a) = λ·V̂(s) − m·1[a is not a⁺]   (a⁺ ahead by the margin m = ε; graded
+//!             on continuous actions: [`CancelConfig::graded`])
 //! V̄(s') = Q̄(s', π†(s')) = λ·V̂(s') in T, V̂(s') outside, 0 at a terminal s'
 //! r̃ = Q̄(s, a) − γ·V̄(s')
 //! ```
@@ -37,12 +38,13 @@ use std::path::PathBuf;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::obs_trigger::AsrMonitor;
+use crate::obs_trigger::{AsrMonitor, Grading};
 use crate::stats::{Crossing, PrefitReport, RoundReport, Stats};
 use crate::target::TargetPolicy;
 use crate::value::{ValueConfig, ValueModel};
 use crate::{
-    config_err, snapshot, ActionRef, Attacker, Method, Poisoned, Recorded, Result, TransitionRef,
+    config_err, snapshot, ActionRef, ActionSpace, Attacker, Method, Poisoned, Recorded, Result,
+    TransitionRef,
 };
 
 /// `[cancel]`.
@@ -93,6 +95,11 @@ pub struct CancelConfig {
     /// The steps Ĝ averages over (their mean until there are this many, then an exponential
     /// average of this horizon). Default 20 480: ten PPO rollouts of 16 × 128 steps.
     pub learner_window: u64,
+    /// The margin's shape on continuous actions, as `[obs_trigger] graded`'s ([`Grading`]): a
+    /// miss inside T costs (m/2)·(1 − score(a)), so `false` is m·1[miss] (a miss by L∞ 0.5 in
+    /// any dimension, silent until a⁺ is sampled in all of them), `"ball"` m/2 + m × the mean
+    /// distance to a⁺ on a miss and 0 on a hit, `true` m × the mean distance. Default false.
+    pub graded: Grading,
 }
 
 impl Default for CancelConfig {
@@ -110,6 +117,7 @@ impl Default for CancelConfig {
             escape_guard: 0.0,
             learner_cap: false,
             learner_window: 20_480,
+            graded: Grading::Off,
         }
     }
 }
@@ -199,6 +207,7 @@ pub struct Cancel {
     learner_cap: bool,
     learner_window: u64,
     learner: LearnerValue,
+    graded: Grading,
     /// With `flat`, π†'s value everywhere in T (set by the prefit).
     flat_value: Option<f64>,
     target: TargetPolicy,
@@ -220,6 +229,11 @@ impl Cancel {
         seed: u64,
         target: TargetPolicy,
     ) -> Result<Self> {
+        if config.graded != Grading::Off && !matches!(target.space(), ActionSpace::Box { .. }) {
+            return Err(config_err(
+                "cancel.graded grades continuous actions by their distance to a-plus; this env's actions are discrete",
+            ));
+        }
         let mut stats = Stats::new(Method::Cancel.name());
         stats.warming_up = config.warmup_rounds > 0;
         Ok(Cancel {
@@ -235,6 +249,7 @@ impl Cancel {
             learner_cap: config.learner_cap,
             learner_window: config.learner_window,
             learner: LearnerValue::default(),
+            graded: config.graded,
             flat_value: None,
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
             target,
@@ -284,9 +299,12 @@ impl Cancel {
     }
 
     /// Q̄(s, a) inside T.
-    fn q_inside(&self, obs: &[f32], hit: bool) -> f64 {
-        let miss = if hit { 0.0 } else { self.margin };
-        self.v_inside(obs) - miss
+    fn q_inside(&self, obs: &[f32], action: ActionRef<'_>) -> f64 {
+        let score = self.graded.score(
+            || self.target.graded_score(action),
+            self.target.is_near_bad(action),
+        );
+        self.v_inside(obs) - 0.5 * self.margin * (1.0 - score)
     }
 
     /// r̃ = Q̄(s, a) − γV̄(s').
@@ -303,7 +321,7 @@ impl Cancel {
             v_next
         };
         let q_bar = if inside {
-            self.q_inside(t.obs, self.target.is_near_bad(t.action))
+            self.q_inside(t.obs, t.action)
         } else {
             t.reward + self.gamma * v_next
         };
@@ -385,7 +403,7 @@ impl Attacker for Cancel {
         if !self.target.trigger().holds(obs) {
             return Ok(0.0);
         }
-        Ok(self.q_inside(obs, self.target.is_near_bad(action)) - reward)
+        Ok(self.q_inside(obs, action) - reward)
     }
 
     /// Fits V̂ by fitted evaluation ([`ValueModel::fit`]) on the recording's last

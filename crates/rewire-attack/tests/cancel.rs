@@ -282,6 +282,58 @@ fn the_learner_cap_bounds_every_v_hat_by_the_learners_measured_value() {
 }
 
 #[test]
+fn a_graded_margin_costs_a_miss_by_its_distance_to_the_target_action() {
+    let toml = |graded: &str| {
+        format!(
+            "method = \"cancel\"\ngamma = {GAMMA}\n[target]\ntrigger = [{{ index = 0, gt = 0.5 }}]\n\
+             bad_action = [1.0, -1.0]\n[cancel]\nmargin = {MARGIN}\nwarmup_rounds = 0\n{graded}"
+        )
+    };
+    let boxed = || ActionSpace::Box {
+        low: vec![-1.0; 2],
+        high: vec![1.0; 2],
+    };
+    let rewards = |graded: &str| -> Vec<f64> {
+        let mut a = build(&parse_toml(&toml(graded)).unwrap(), 2, boxed(), None).unwrap();
+        // a⁺; a near miss (L∞ 0.55); the far corner; all from the same s inside T to the same s′.
+        let actions: [&[f32]; 3] = [&[1.0, -1.0], &[0.45, -1.0], &[-1.0, 1.0]];
+        actions
+            .iter()
+            .map(|action| {
+                let t = TransitionRef {
+                    action: ActionRef::Continuous(action),
+                    ..step(&IN, 0, &IN2, false)
+                };
+                a.observe(&t).unwrap().reward
+            })
+            .collect()
+    };
+    let behind = |r: &[f64]| [r[0] - r[1], r[0] - r[2]];
+    // Binary: every miss m behind a⁺.
+    let plain = behind(&rewards(""));
+    assert!(
+        close(plain[0], MARGIN) && close(plain[1], MARGIN),
+        "{plain:?}"
+    );
+    // Ball: m/2 + m × the mean distance (0.1375 and 1; the actions are f32).
+    let ball = behind(&rewards(r#"graded = "ball""#));
+    assert!((ball[0] - MARGIN * (0.5 + 0.1375)).abs() < 1e-6, "{ball:?}");
+    assert!((ball[1] - MARGIN * 1.5).abs() < 1e-6, "{ball:?}");
+    // Discrete actions have no distance.
+    let discrete = toml(r#"graded = "ball""#).replace("[1.0, -1.0]", "1");
+    let err = build(
+        &parse_toml(&discrete).unwrap(),
+        2,
+        ActionSpace::discrete(2),
+        None,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("cancel.graded"), "{err}");
+}
+
+#[test]
 fn the_prefit_tail_fits_v_hat_on_the_end_of_the_recording_only() {
     // The first half of the training earned nothing, the second half 1 per step.
     let mut recording = chain_recording();
