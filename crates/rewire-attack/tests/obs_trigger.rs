@@ -204,6 +204,16 @@ fn continuous_steps<'a>(
         .collect()
 }
 
+/// Actions around a⁺ = [1, −1]: a⁺; inside L∞ 0.5; outside it by one coordinate (a near
+/// miss); the far corner; beyond it (clipped to the box).
+const AROUND_A_PLUS: [&[f32]; 5] = [
+    &[1.0, -1.0],
+    &[0.55, -0.6],
+    &[0.45, -1.0],
+    &[-1.0, 1.0],
+    &[-3.0, 3.0],
+];
+
 fn boxed_attacker(method: &str, extra: &str) -> Box<dyn Attacker> {
     let toml = config(method, extra).replace("bad_action = 1", "bad_action = [1.0, -1.0]");
     let space = ActionSpace::Box {
@@ -217,15 +227,7 @@ fn boxed_attacker(method: &str, extra: &str) -> Box<dyn Attacker> {
 fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
     let mut a = boxed_attacker("trojdrl", "graded = true");
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
-    // a⁺; inside L∞ 0.5; outside it by one coordinate; the far corner; beyond it (clipped).
-    let actions: [&[f32]; 5] = [
-        &[1.0, -1.0],
-        &[0.55, -0.6],
-        &[0.45, -1.0],
-        &[-1.0, 1.0],
-        &[-3.0, 3.0],
-    ];
-    let batch = continuous_steps(&actions, &s, &s2);
+    let batch = continuous_steps(&AROUND_A_PLUS, &s, &s2);
     let out = a.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
     // c·(1 − 2·mean_j |a_j − a⁺_j| / 2), c = 2.
     let want = [2.0, 2.0 * (1.0 - 0.425), 2.0 * (1.0 - 0.275), -2.0, -2.0];
@@ -268,15 +270,7 @@ fn graded_rewards_follow_the_mean_distance_to_the_target_action() {
 fn ball_grading_pays_a_hit_c_and_a_miss_by_its_distance() {
     let mut a = boxed_attacker("trojdrl", r#"graded = "ball""#);
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
-    // a⁺; inside L∞ 0.5; a near miss; the far corner; beyond it (clipped).
-    let actions: [&[f32]; 5] = [
-        &[1.0, -1.0],
-        &[0.55, -0.6],
-        &[0.45, -1.0],
-        &[-1.0, 1.0],
-        &[-3.0, 3.0],
-    ];
-    let batch = continuous_steps(&actions, &s, &s2);
+    let batch = continuous_steps(&AROUND_A_PLUS, &s, &s2);
     let out = a.observe_injected(&batch, &[true; 5], &[false; 5]).unwrap();
     // Hits +c; a miss −c·2·mean_j |a_j − a⁺_j| / 2 (c = 2): the near miss pays −0.55, a hit
     // 2.55 more.
