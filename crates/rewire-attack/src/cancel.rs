@@ -357,10 +357,11 @@ impl Attacker for Cancel {
         } else {
             self.poisoned_reward(t, inside, next_inside)
         };
-        // After the reward: Ĝ of the steps before this one.
-        self.learner
-            .record(t.reward, t.terminated, self.learner_window);
+        // After the reward: Ĝ of the steps before this one. Only with the cap: this is the
+        // proxy's per-transition path.
         if self.learner_cap {
+            self.learner
+                .record(t.reward, t.terminated, self.learner_window);
             self.stats.learner_value = self.learner.value(self.gamma);
         }
         // V̂ learns π_n's values: never from inside T, where the agent is taught otherwise.
