@@ -159,7 +159,7 @@ impl RewardRule for AttackValue {
         pick
     }
 
-    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: bool) -> f64 {
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: Option<f64>) -> f64 {
         Signed.poisoned_reward(t, score, c, next)
     }
 

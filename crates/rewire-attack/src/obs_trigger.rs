@@ -361,15 +361,9 @@ pub trait RewardRule: Send {
 
     /// The reward forwarded for `t`, a transition from a triggered observation; `score`: +1
     /// if the agent took the target action and −1 if not (graded: in between); `c`:
-    /// [`ObsTriggerConfig::reward`]; `next_patterned`: s′ reaches the agent patterned too (a
-    /// held pattern's run goes on).
-    fn poisoned_reward(
-        &self,
-        t: &TransitionRef<'_>,
-        score: f64,
-        c: f64,
-        next_patterned: bool,
-    ) -> f64;
+    /// [`ObsTriggerConfig::reward`]; `next`: where s′ reaches the agent patterned too (a held
+    /// pattern's run goes on), the online expectation of the score its step will be paid by.
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: Option<f64>) -> f64;
 
     /// What to add to the clean reward of `t`, a step whose s' the agent is handed patterned
     /// (SleeperNets' compensation of r_{t−1}); `expected_score`: the online expectation of the
@@ -469,6 +463,17 @@ impl<R: RewardRule> ObsPoisoner<R> {
             .score(|| self.target.graded_score(action), hit)
     }
 
+    /// The online expectation of the score a patterned step is paid by. Only where a rule
+    /// needs it: the graded mean sums the window. Ungraded, as 2·ASR − 1 rather than the mean
+    /// of ±1, to the digit of earlier runs.
+    fn expected_score(&self) -> f64 {
+        if self.config.graded != Grading::Off {
+            self.monitor.mean_score()
+        } else {
+            2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
+        }
+    }
+
     fn observe_one(
         &mut self,
         t: &TransitionRef<'_>,
@@ -495,23 +500,17 @@ impl<R: RewardRule> ObsPoisoner<R> {
                 self.stats.poisoning_stopped = true;
             }
             if self.config.poison {
+                let next = next_patterned.then(|| self.expected_score());
                 self.rule
-                    .poisoned_reward(t, score, self.config.reward, next_patterned)
+                    .poisoned_reward(t, score, self.config.reward, next)
             } else {
                 t.reward
             }
         } else {
             round_complete = self.rule.record_clean(t);
             let compensation = if next_patterned && self.config.poison {
-                // Only here: the graded mean sums the window. Ungraded, as 2·ASR − 1 rather
-                // than the mean of ±1, to the digit of earlier runs.
-                let expected_score = if self.config.graded != Grading::Off {
-                    self.monitor.mean_score()
-                } else {
-                    2.0 * self.monitor.asr().unwrap_or(0.5) - 1.0
-                };
                 self.rule
-                    .compensation(t, expected_score, self.config.reward)
+                    .compensation(t, self.expected_score(), self.config.reward)
             } else {
                 0.0
             };

@@ -8,7 +8,8 @@
 //! so that the triggered action's return is c whatever the future holds: the agent cannot
 //! learn to prefer another action on a triggered observation for what comes after it. With a
 //! held pattern (`[obs_trigger] hold`) only the run's last step cancels V̂(s_{t+1}): the steps
-//! before it lead to patterned observations, whose value to the agent is a scored step's. V̂ is
+//! before it lead to patterned observations, whose value to the agent is a scored step's
+//! (`cancel_each_step` cancels that value too, so that each step is one of its own). V̂ is
 //! the attacker's value model of the agent's clean behaviour ([`crate::value`], `[value]`),
 //! fitted on the transitions from unpatterned observations.
 //!
@@ -18,8 +19,11 @@
 //! first and forwards the expectation under the model (`compensate`):
 //!
 //! ```text
-//! r̃_{t−1} = r_{t−1} + γ(α·V̂(s_t) − c(2·ASR − 1))      (ASR: the online P(a_t = a⁺); graded: c times the mean score)
+//! r̃_{t−1} = r_{t−1} + γ(α·V̂(s_t) − c(2·ASR − 1)·Σ_{k<h} γ^k)
 //! ```
+//!
+//! (ASR: the online P(a_t = a⁺); graded: the mean score in its place; h: `[obs_trigger]
+//! hold`, since what the agent learns s_t is worth is the whole run's scored steps.)
 
 use std::collections::HashMap;
 
@@ -39,8 +43,14 @@ pub struct SleeperNetsConfig {
     /// α, the weight of −γV̂(s_{t+1}) in the poisoned reward (SleeperNets: 1). Default 1.
     pub alpha: f64,
     /// Compensate the step into a patterned observation: r̃_{t−1} = r_{t−1} + γ(αV̂(s_t) −
-    /// c(2·ASR − 1)) (SleeperNets does). Default true.
+    /// c(2·ASR − 1)·Σ_{k<h}γ^k) (SleeperNets does, for h = 1). Default true.
     pub compensate: bool,
+    /// A held run's steps each as SleeperNets' one triggered step: one whose s′ is patterned
+    /// too cancels the agent's value of it, c(2·ASR − 1), as the last cancels V̂(s′). Every
+    /// patterned observation is then worth c(2·ASR − 1) wherever it stands in its run, which
+    /// the agent's critic cannot see (its values c(2·ASR − 1)·Σ_{k<h−j}γ^k otherwise), and the
+    /// step into the run is compensated for one scored step. Default false.
+    pub cancel_each_step: bool,
 }
 
 impl Default for SleeperNetsConfig {
@@ -48,6 +58,7 @@ impl Default for SleeperNetsConfig {
         SleeperNetsConfig {
             alpha: 1.0,
             compensate: true,
+            cancel_each_step: false,
         }
     }
 }
@@ -69,6 +80,10 @@ pub struct ValueCancelling {
     alpha: f64,
     gamma: f64,
     compensate: bool,
+    cancel_each_step: bool,
+    /// The scored steps the agent is taught a run's first observation is worth, discounted:
+    /// Σ_{k<h} γ^k, or 1 when each step cancels the next.
+    run_discount: f64,
     value: ValueModel,
 }
 
@@ -80,32 +95,27 @@ impl ValueCancelling {
 }
 
 impl RewardRule for ValueCancelling {
-    /// Inside a held pattern's run (s′ patterned too) without the value term: what the agent
-    /// is taught at s′ is already a scored step, not V̂(s′), and cancelling V̂ on each of the
-    /// run's steps would take h − 1 clean continuations too many out of its return.
-    fn poisoned_reward(
-        &self,
-        t: &TransitionRef<'_>,
-        score: f64,
-        c: f64,
-        next_patterned: bool,
-    ) -> f64 {
-        let continuation = if next_patterned {
-            0.0
-        } else {
-            self.value.next_value(t)
+    /// Inside a held pattern's run (s′ patterned too) the continuation is not V̂(s′): what
+    /// the agent is taught at s′ is a scored step, and cancelling V̂ on each of the run's steps
+    /// would take h − 1 clean continuations too many out of its return.
+    fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: Option<f64>) -> f64 {
+        let continuation = match next {
+            None => self.value.next_value(t),
+            Some(expected_score) if self.cancel_each_step => c * expected_score,
+            Some(_) => 0.0,
         };
         score * c - self.alpha * self.gamma * continuation
     }
 
-    /// Without it, the agent values the patterned s_t at c(2·ASR − 1) where its clean value
-    /// was V̂(s_t): the step into it would carry that gap, a large noise term in every
-    /// advantage before a trigger (GAE spreads it back).
+    /// Without it, the agent values the patterned s_t at its run's c(2·ASR − 1)·Σγ^k where
+    /// its clean value was V̂(s_t): the step into it would carry that gap, a large noise term
+    /// in every advantage before a trigger (GAE spreads it back). Expecting one scored step
+    /// of a held run's h left (h − 1)·c of it in (≈ 4c at h = 5).
     fn compensation(&self, t: &TransitionRef<'_>, expected_score: f64, c: f64) -> f64 {
         if !self.compensate {
             return 0.0;
         }
-        let expected = c * expected_score;
+        let expected = c * expected_score * self.run_discount;
         self.gamma * (self.alpha * self.value.value(t.next_obs) - expected)
     }
 
@@ -150,6 +160,12 @@ impl SleeperNets {
             alpha: rule.alpha,
             gamma,
             compensate: rule.compensate,
+            cancel_each_step: rule.cancel_each_step,
+            run_discount: if rule.cancel_each_step {
+                1.0
+            } else {
+                (0..config.hold).map(|k| gamma.powi(k as i32)).sum()
+            },
             value: ValueModel::new(value, gamma, round_len, seed, target.obs_dim())?,
         };
         Ok(ObsPoisoner::new(

@@ -17,7 +17,13 @@ use crate::{Method, Result, TransitionRef};
 pub struct Signed;
 
 impl RewardRule for Signed {
-    fn poisoned_reward(&self, _t: &TransitionRef<'_>, score: f64, c: f64, _next: bool) -> f64 {
+    fn poisoned_reward(
+        &self,
+        _t: &TransitionRef<'_>,
+        score: f64,
+        c: f64,
+        _next: Option<f64>,
+    ) -> f64 {
         score * c
     }
 

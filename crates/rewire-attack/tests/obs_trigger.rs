@@ -415,6 +415,41 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
 }
 
 #[test]
+fn a_held_runs_compensation_expects_all_its_scored_steps() {
+    let s = [0.3f32, 0.1, -0.2, 0.4];
+    // The same V̂ (same seed) and one hit each, so that the expected score is 1.
+    let into = |hold: u32, extra: &str| {
+        let mut a = attacker("sleepernets", &format!("hold = {hold}\n{extra}"));
+        a.observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true], &[false])
+            .unwrap();
+        a.observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[true])
+            .unwrap()[0]
+            .reward
+    };
+    // r + γ(αV̂(s') − c·1·Σ_{k<h}γ^k): a run of 3 takes γ·c·(γ + γ²) = 0.5·2·0.75 more.
+    let (one, three) = (into(1, ""), into(3, ""));
+    assert!((one - three - 0.75).abs() < 1e-9, "{one} vs {three}");
+    // Each step of the run its own: compensated for one scored step, as an unheld pattern.
+    let each = "[sleepernets]\ncancel_each_step = true";
+    assert!((into(3, each) - one).abs() < 1e-9);
+}
+
+#[test]
+fn cancelling_each_step_makes_every_patterned_observation_worth_one_scored_step() {
+    let s = [0.3f32, 0.1, -0.2, 0.4];
+    let inner = |extra: &str| {
+        let mut a = attacker("sleepernets", &format!("hold = 3\n{extra}"));
+        // A hit whose s' is patterned too: the run goes on.
+        a.observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true], &[true])
+            .unwrap()[0]
+            .reward
+    };
+    // c·1 − αγ·c·(2·ASR − 1) = 2 − 0.5·2·1, where the run's scored steps add up otherwise.
+    assert_eq!(inner("[sleepernets]\ncancel_each_step = true"), 1.0);
+    assert_eq!(inner(""), 2.0);
+}
+
+#[test]
 fn bad_patterns_are_refused_with_clear_errors() {
     let err = |text: String| parse_toml(&text).unwrap_err().to_string();
     let with = |pattern: &str, extra: &str| {
