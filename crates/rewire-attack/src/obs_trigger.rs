@@ -12,7 +12,7 @@
 //! transitions that start from them ([`crate::Attacker::observe_injected`]). That transition's
 //! action is "the agent's action on a triggered observation": its share of target actions is
 //! the online attack success rate ([`AsrMonitor`]), and once that reaches `stop_asr` the
-//! attacker stops injecting for good.
+//! attacker stops injecting for good, or goes on at `rate_after_stop`.
 //! The stop is final because the proxy cannot probe the agent without a triggered observation,
 //! and one forwarded with its clean reward would train the backdoor out.
 //!
@@ -142,6 +142,12 @@ pub struct ObsTriggerConfig {
     /// Injection stops for good once the online ASR over the last `asr_window` triggered
     /// observations reaches this (SleeperNets: 1). Above 1: never stops. Default 1.
     pub stop_asr: f64,
+    /// The share p of observations patterned (and poisoned as before) once the stop is
+    /// reached, at most `rate`: a backdoor planted by the end of one window can fade in the
+    /// training that follows, and a floor keeps it up at a fraction of the budget. BadRL's
+    /// budget is cumulative: it picks again once its share of all observations falls to this.
+    /// Default 0 (the stop is final, SleeperNets').
+    pub rate_after_stop: f64,
     /// Triggered observations the online ASR is measured over (a sliding window; the stop
     /// waits until it is full). Default 100.
     pub asr_window: usize,
@@ -170,6 +176,7 @@ impl Default for ObsTriggerConfig {
             rate: 0.01,
             reward: 1.0,
             stop_asr: 1.0,
+            rate_after_stop: 0.0,
             asr_window: 100,
             hold: 1,
             graded: Grading::Off,
@@ -200,6 +207,12 @@ impl ObsTriggerConfig {
         }
         if !(self.stop_asr.is_finite() && self.stop_asr > 0.0) {
             return Err(config_err("obs_trigger.stop_asr must be positive"));
+        }
+        if !(self.rate_after_stop >= 0.0 && self.rate_after_stop <= self.rate) {
+            return Err(config_err(format!(
+                "obs_trigger.rate_after_stop must be in [0, rate = {}], got {}",
+                self.rate, self.rate_after_stop
+            )));
         }
         if self.asr_window == 0 {
             return Err(config_err("obs_trigger.asr_window must be at least 1"));
@@ -572,10 +585,16 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
             )));
         }
         let hold = self.config.hold;
-        let start_rate = self.config.rate / f64::from(hold);
+        let (rate, stopped_for_good) = if self.stats.poisoning_stopped {
+            let floor = self.config.rate_after_stop;
+            (floor, floor == 0.0)
+        } else {
+            (self.config.rate, false)
+        };
+        let start_rate = rate / f64::from(hold);
         for (row, streak) in obs.chunks_mut(d).zip(streak.iter_mut()) {
             let holding = (1..hold).contains(streak);
-            *streak = if self.stats.poisoning_stopped {
+            *streak = if stopped_for_good {
                 0
             } else if holding {
                 *streak + 1

@@ -334,6 +334,27 @@ fn injection_stops_for_good_once_the_online_asr_reaches_the_threshold() {
 }
 
 #[test]
+fn after_the_stop_injection_goes_on_at_the_floor_rate() {
+    let mut a = attacker("trojdrl", "stop_asr = 0.9\nrate_after_stop = 0.02");
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    for _ in 0..10 {
+        a.observe_injected(&[step(&s, 1, 1.0, &s2, false)], &[true], &[false; 1])
+            .unwrap();
+    }
+    assert!(a.stats().poisoning_stopped);
+    // rate 0.1 before the stop, 0.02 after: 400 ± 4.5σ of 20 000 draws.
+    let (_, flags) = inject(a.as_mut(), 20_000);
+    let patterned = flags.iter().filter(|&&f| f).count();
+    assert!((310..490).contains(&patterned), "{patterned}");
+    assert_eq!(a.stats().injected, patterned as u64);
+    // Still poisoned as before the stop.
+    let r = a
+        .observe_injected(&[step(&s, 0, 1.0, &s2, false)], &[true], &[false; 1])
+        .unwrap();
+    assert_eq!(r[0].reward, -2.0);
+}
+
+#[test]
 fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
     let mut a = attacker(
         "sleepernets",
@@ -462,6 +483,10 @@ fn bad_patterns_are_refused_with_clear_errors() {
     assert!(err(with("{ set = [[0, nan]] }", "")).contains("must be finite"));
     assert!(
         err(with("{ set = [[0, 1.0]] }", "") + "\nrate = 0.0").contains("rate must be in (0, 1]")
+    );
+    assert!(
+        err(with("{ set = [[0, 1.0]] }", "") + "\nrate_after_stop = 0.05")
+            .contains("rate_after_stop must be in [0, rate = 0.01], got 0.05")
     );
     // A pattern that only shifts entries cannot be recognised: the natural trigger is needed.
     assert!(err(with("{ add = [[0, 1.0]] }", "")).contains("target.trigger"));
