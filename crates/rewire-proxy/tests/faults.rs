@@ -218,10 +218,16 @@ async fn agents_that_disconnect_mid_episode_leave_no_fds_or_memory_behind() {
             p.fds, p.rss_kib, e.fds, e.rss_kib
         );
     }
-    let (_, first) = samples.iter().find(|(c, _)| *c == WARMUP).copied().unwrap();
-    let (_, last) = *samples.last().unwrap();
-    // After warm-up: fds back to where they were, memory within a small band (a leak of one
-    // session's state per cycle would be hundreds of KiB to MiBs over the cycles).
+    let after_warmup: Vec<[Usage; 2]> = samples
+        .iter()
+        .filter(|(c, _)| *c >= WARMUP)
+        .map(|(_, usage)| *usage)
+        .collect();
+    let (first, last) = (after_warmup[0], after_warmup[after_warmup.len() - 1]);
+    // After warm-up: fds back to where they were. Memory: a leak of one session's state grows
+    // RSS in every 100 cycles alike, so the median step times the steps is the leak; the
+    // allocator moves RSS by 1–2 MiB steps now and then (one such step failed a first-to-last
+    // bound under load), which the median ignores and the total bounds.
     for (i, (name, _)) in pids.iter().enumerate() {
         assert!(
             last[i].fds <= first[i].fds + 2,
@@ -229,11 +235,16 @@ async fn agents_that_disconnect_mid_episode_leave_no_fds_or_memory_behind() {
             first[i].fds,
             last[i].fds
         );
-        let grown = last[i].rss_kib as i64 - first[i].rss_kib as i64;
+        let rss: Vec<i64> = after_warmup.iter().map(|u| u[i].rss_kib as i64).collect();
+        let mut steps: Vec<i64> = rss.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_unstable();
+        let steady = steps[steps.len() / 2] * steps.len() as i64;
+        let grown = rss[rss.len() - 1] - rss[0];
         let tolerance = if *name == "proxy" { 4096 } else { 8192 };
         assert!(
-            grown <= tolerance,
-            "{name} RSS grew by {grown} KiB over {} cycles after warm-up",
+            steady <= tolerance && grown <= 2 * tolerance,
+            "{name} RSS grew by {grown} KiB over {} cycles after warm-up ({steady} KiB at the \
+             median rate): {rss:?}",
             cycles - WARMUP
         );
     }
