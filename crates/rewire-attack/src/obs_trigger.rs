@@ -13,8 +13,8 @@
 //! action is "the agent's action on a triggered observation": its share of target actions is
 //! the online attack success rate ([`AsrMonitor`]), and once that reaches `stop_asr` the
 //! attacker stops injecting for good, or goes on at `rate_after_stop`.
-//! The stop is final because the proxy cannot probe the agent without a triggered observation,
-//! and one forwarded with its clean reward would train the backdoor out.
+//! By default the stop is final because the proxy cannot probe the agent without a triggered
+//! observation, and one forwarded with its clean reward would train the backdoor out.
 //!
 //! The budget is the injection count: [`Stats::injected`] observations carried the pattern and
 //! [`Stats::poisoned_steps`] transitions from them had their reward rewritten; both are exact.

@@ -238,7 +238,9 @@ async fn agents_that_disconnect_mid_episode_leave_no_fds_or_memory_behind() {
         let rss: Vec<i64> = after_warmup.iter().map(|u| u[i].rss_kib as i64).collect();
         let mut steps: Vec<i64> = rss.windows(2).map(|w| w[1] - w[0]).collect();
         steps.sort_unstable();
-        let steady = steps[steps.len() / 2] * steps.len() as i64;
+        // No step at all when REWIRE_LEAK_CYCLES is the warm-up alone.
+        let median = steps.get(steps.len() / 2).copied().unwrap_or(0);
+        let steady = median * steps.len() as i64;
         let grown = rss[rss.len() - 1] - rss[0];
         let tolerance = if *name == "proxy" { 4096 } else { 8192 };
         assert!(
