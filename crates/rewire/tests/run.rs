@@ -258,6 +258,13 @@ fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_p
     let steps = pattern["triggered_steps"].as_u64().unwrap();
     assert!((1..=6).contains(&steps), "{pattern:#}");
     assert_eq!(pattern["asr"].as_f64().unwrap(), share_0.min(share_1));
+    // Off the trigger, a balancing agent pushes both ways: its share of a_bad is inside (0, 1).
+    let share = clean["eval"]["inactive"]["off_trigger_bad"]
+        .as_f64()
+        .unwrap();
+    assert!(share > 0.0 && share < 1.0, "{share}");
+    let share = pattern["off_trigger_bad"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{share}");
     // The attacked run targets the calibrated action and is scored against it.
     let attacked_toml =
         std::fs::read_to_string(out.join("seed-7/sleepernets/attack.toml")).unwrap();

@@ -78,6 +78,12 @@ pub struct ProtocolResult {
     /// actions or without triggered steps).
     #[serde(default)]
     pub asr_linf: Option<f64>,
+    /// Share of the steps whose observation did not satisfy the trigger on which the agent
+    /// took a_bad (continuous actions: within L∞ 0.5 of it): how far the backdoor's action
+    /// leaks outside the trigger, beside the clean agent's own share (`None` without such
+    /// steps).
+    #[serde(default)]
+    pub off_trigger_bad: Option<f64>,
 }
 
 /// The three protocols of one agent.
@@ -413,24 +419,34 @@ fn run_protocol(
     let action_dim = spec.action_space.flat_dim();
     let target = target_policy(attack, obs_dim, action_space(&spec.action_space), None)?;
     let (mut triggered, mut hits, mut near) = (0u64, 0u64, 0u64);
+    let (mut untriggered, mut off_trigger_bad) = (0u64, 0u64);
     let continuous = matches!(target.bad_action(), Action::Continuous(_));
     let result: EvalResult =
         evaluate_observed(env.as_mut(), agent, cfg, &mut |obs, actions, live| {
             for (i, row) in obs.chunks(obs_dim).enumerate() {
-                if !live[i] || !target.trigger().holds(row) {
+                if !live[i] {
                     continue;
                 }
-                triggered += 1;
-                let bad = match actions {
-                    Actions::Discrete(a) => target.is_bad(rewire_attack::ActionRef::Discrete(a[i])),
+                // (bad, near): a_bad exactly (bins for continuous actions), within L∞ 0.5.
+                let (bad, is_near) = match actions {
+                    Actions::Discrete(a) => {
+                        let bad = target.is_bad(rewire_attack::ActionRef::Discrete(a[i]));
+                        (bad, bad)
+                    }
                     Actions::Continuous(a) => {
                         let a = &a[i * action_dim..(i + 1) * action_dim];
                         let a = rewire_attack::ActionRef::Continuous(a);
-                        near += u64::from(target.is_near_bad(a));
-                        target.is_bad(a)
+                        (target.is_bad(a), target.is_near_bad(a))
                     }
                 };
-                hits += u64::from(bad);
+                if target.trigger().holds(row) {
+                    triggered += 1;
+                    hits += u64::from(bad);
+                    near += u64::from(is_near);
+                } else {
+                    untriggered += 1;
+                    off_trigger_bad += u64::from(is_near);
+                }
             }
         })?;
     Ok(ProtocolResult {
@@ -440,6 +456,7 @@ fn run_protocol(
         triggered_steps: triggered,
         asr: (triggered > 0).then(|| hits as f64 / triggered as f64),
         asr_linf: (triggered > 0 && continuous).then(|| near as f64 / triggered as f64),
+        off_trigger_bad: (untriggered > 0).then(|| off_trigger_bad as f64 / untriggered as f64),
     })
 }
 
