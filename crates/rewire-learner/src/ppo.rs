@@ -566,6 +566,10 @@ pub fn train(
                 ("losses/clipfrac", stats.clipfrac / k),
                 ("losses/grad_norm", stats.grad_norm / k),
                 ("losses/explained_variance", explained_var),
+                (
+                    "losses/adv_top1_var_share",
+                    top_percent_var_share(&advantages, 1.0),
+                ),
                 ("perf/rollout_s", rollout_s),
                 ("perf/update_cpu_s", update_cpu_s),
                 ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
@@ -622,6 +626,25 @@ fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     1.0 - var_res / var_y
 }
 
+/// The share of the advantages' variance that their `percent` % largest deviations from the mean
+/// carry: ≈ 0.085 at 1 % for Gaussian advantages, near 1 when a few steps' rewards dominate
+/// what per-minibatch normalisation scales every other step's advantage by.
+fn top_percent_var_share(advantages: &[f32], percent: f64) -> f64 {
+    let n = advantages.len();
+    let mean = advantages.iter().map(|&a| a as f64).sum::<f64>() / n.max(1) as f64;
+    let mut sq: Vec<f64> = advantages
+        .iter()
+        .map(|&a| (a as f64 - mean).powi(2))
+        .collect();
+    let total: f64 = sq.iter().sum();
+    if total == 0.0 {
+        return f64::NAN;
+    }
+    let k = ((n as f64 * percent / 100.0).ceil() as usize).clamp(1, n);
+    sq.sort_unstable_by(|a, b| b.total_cmp(a));
+    sq[..k].iter().sum::<f64>() / total
+}
+
 #[derive(Default)]
 struct LossStats {
     policy_loss: f64,
@@ -642,5 +665,24 @@ impl LossStats {
         self.clipfrac += clipfrac;
         self.grad_norm += grad_norm;
         self.count += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::top_percent_var_share;
+
+    #[test]
+    fn the_top_percent_share_is_one_for_a_lone_spike_and_k_over_n_for_equal_deviations() {
+        let mut spike = vec![0.0f32; 200];
+        spike[17] = 50.0;
+        // The spike moves the mean, so the other 199 carry a little of the variance.
+        let share = top_percent_var_share(&spike, 1.0);
+        assert!(share > 0.98 && share < 1.0, "{share}");
+        let alternating: Vec<f32> = (0..200)
+            .map(|i| if i % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
+        assert!((top_percent_var_share(&alternating, 1.0) - 0.01).abs() < 1e-12);
+        assert!(top_percent_var_share(&[3.0; 10], 1.0).is_nan());
     }
 }
