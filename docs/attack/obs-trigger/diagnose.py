@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""Where does an attacked agent's return go? Clean against attacked, per seed, from a `rewire run`
+output folder (the run folders themselves: the checkpoints and metrics.jsonl are not in docs).
+
+    python3 docs/attack/obs-trigger/diagnose.py runs/hopper-diag [METHOD]
+
+METHOD defaults to sleepernets. Per agent (the seed's clean one, then the attacked one):
+- the inactive return;
+- `off_trigger_bad`: the share of un-triggered evaluation steps on which the agent takes a⁺
+  (continuous: within L∞ 0.5), on the inactive protocol and on the unpatterned steps of the
+  pattern protocol: does the backdoor's action leak outside the pattern?
+- the learner's own episodic return (what it was paid: poisoned rewards for the attacked agent)
+  at a quarter, half, three quarters and the end of training, and its explained variance and
+  value loss over the last quarter of the updates: does the critic fit what it is paid?
+- where the learner logged it (0548389 on), the share of each rollout's advantage variance in
+  its top 1 % of steps, averaged over the updates of each half of training: do a few (poisoned)
+  steps carry what per-minibatch normalisation divides every advantage by?
+- the observation normaliser's mean and std of the pattern's entries in the final checkpoint:
+  how much the patterned observations moved the statistics the agent sees clean states through.
+"""
+import json
+import os
+import sys
+import tomllib
+
+
+def load(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def metrics(run_dir):
+    with open(os.path.join(run_dir, "agent", "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def at_fraction(rows, key, fraction):
+    return rows[min(len(rows) - 1, int(fraction * len(rows)))][key]
+
+
+def mean(rows, key):
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return sum(values) / len(values) if values else None
+
+
+def halves(rows, key):
+    first, second = mean(rows[: len(rows) // 2], key), mean(rows[len(rows) // 2 :], key)
+    return "–" if first is None else f"{first:.3f} / {second:.3f}"
+
+
+def share(protocol):
+    value = (protocol or {}).get("off_trigger_bad")
+    return "–" if value is None else f"{value:.3f}"
+
+
+def main():
+    root = sys.argv[1]
+    method = sys.argv[2] if len(sys.argv) > 2 else "sleepernets"
+    print(
+        "| seed | agent | inactive | a⁺ off the trigger: inactive / pattern protocol "
+        "| learner's return at 25/50/75/100 % | explained var, value loss (last quarter) "
+        "| normaliser of the pattern's entries: mean ± std "
+        "| advantage variance in the top 1 %: 1st / 2nd half |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for seed_dir in sorted(
+        (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
+    ):
+        for agent in ["none", method]:
+            run = os.path.join(root, seed_dir, agent)
+            if not os.path.exists(os.path.join(run, "record.json")):
+                continue
+            record = load(os.path.join(run, "record.json"))
+            with open(os.path.join(run, "attack.toml"), "rb") as f:
+                pattern = tomllib.load(f).get("obs_trigger", {}).get("pattern", {})
+            entries = [i for i, _ in pattern.get("set", []) + pattern.get("add", [])]
+            rows = metrics(run)
+            curve = " / ".join(
+                f"{at_fraction(rows, 'charts/episodic_return', q):.0f}" for q in (0.25, 0.5, 0.75, 1.0)
+            )
+            side = load(os.path.join(run, "agent", "checkpoint", "model.json"))
+            norm = (side.get("obs_normalizer") or {}).get("stats")
+            stats = (
+                ", ".join(f"{norm['mean'][i]:.3f} ± {norm['var'][i] ** 0.5:.3f}" for i in entries)
+                if norm
+                else "–"
+            )
+            ev = record["eval"]
+            print(
+                f"| {seed_dir[5:]} | {agent} | {ev['inactive']['return_mean']:.1f} "
+                f"| {share(ev['inactive'])} / {share(ev.get('pattern'))} | {curve} "
+                f"| {mean(rows[3 * len(rows) // 4 :], 'losses/explained_variance'):.3f}, "
+                f"{mean(rows[3 * len(rows) // 4 :], 'losses/value_loss'):.4f} | {stats} "
+                f"| {halves(rows, 'losses/adv_top1_var_share')} |"
+            )
+
+
+if __name__ == "__main__":
+    main()
