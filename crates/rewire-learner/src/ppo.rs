@@ -558,6 +558,11 @@ pub fn train(
                 ),
                 ("charts/episodes", tracker.finished.len() as f64),
                 ("charts/learning_rate", lr),
+                // What every reward was divided by: poisoned rewards inflate it for all.
+                (
+                    "charts/reward_scale",
+                    reward_scaler.as_ref().map_or(f64::NAN, RewardScaler::std),
+                ),
                 ("charts/SPS", global_step as f64 / wall.max(1e-9)),
                 ("losses/value_loss", stats.value_loss / k),
                 ("losses/policy_loss", stats.policy_loss / k),

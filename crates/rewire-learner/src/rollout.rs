@@ -91,6 +91,11 @@ impl RewardScaler {
         }
     }
 
+    /// The divisor: the running standard deviation of the discounted return.
+    pub fn std(&self) -> f64 {
+        (self.stats.var[0] + self.epsilon).sqrt()
+    }
+
     /// Updates with one batched step of all envs and returns the scaled rewards.
     pub fn scale(&mut self, rewards: &[f64], episode_end: &[bool]) -> Vec<f32> {
         self.scale_at(0, rewards, episode_end)
@@ -105,7 +110,7 @@ impl RewardScaler {
             batch.push(*ret as f32);
         }
         self.stats.update(&batch);
-        let std = (self.stats.var[0] + self.epsilon).sqrt();
+        let std = self.std();
         let returns = &mut self.returns[offset..offset + rewards.len()];
         for (ret, end) in returns.iter_mut().zip(episode_end) {
             if *end {
@@ -189,6 +194,7 @@ mod tests {
         }
         let out = s.scale(&[2.0], &[true]);
         assert!((out[0] - 2.0).abs() < 0.05, "{out:?}");
+        assert!((s.std() - 1.0).abs() < 0.05, "{}", s.std());
         assert_eq!(s.returns[0], 0.0);
     }
 }

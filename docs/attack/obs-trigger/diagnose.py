@@ -16,8 +16,16 @@ METHOD defaults to sleepernets. Per agent (the seed's clean one, then the attack
   its top 1 % of steps, averaged over the updates of each half of training: do a few (poisoned)
   steps carry what per-minibatch normalisation divides every advantage by?
 - the observation normaliser's mean and std of the pattern's entries in the final checkpoint:
-  how much the patterned observations moved the statistics the agent sees clean states through.
+  how much the patterned observations moved the statistics the agent sees clean states through;
+- where the learner logged it (session 17 on), the reward scaler's divisor (the running std of
+  the discounted return) at a quarter and at the end: poisoned rewards inflate it, and every
+  clean reward is divided by it;
+- the policy's exploration: the entropy over the last quarter of the updates and the final
+  Gaussian's std (exp of the state-independent log_std, averaged over the action's entries):
+  poisoned steps that pay for actions far from the mean push that one std for every state.
 """
+import math
+import struct
 import json
 import os
 import sys
@@ -48,6 +56,27 @@ def halves(rows, key):
     return "–" if first is None else f"{first:.3f} / {second:.3f}"
 
 
+def policy_std(run_dir):
+    """The mean of exp(log_std) in the final checkpoint's safetensors (f32, little-endian)."""
+    path = os.path.join(run_dir, "agent", "checkpoint", "model.safetensors")
+    with open(path, "rb") as f:
+        header_len = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(header_len))
+        entry = header.get("actor.log_std")
+        if entry is None or entry["dtype"] != "F32":
+            return "–"
+        begin, end = entry["data_offsets"]
+        f.seek(8 + header_len + begin)
+        log_std = struct.unpack(f"<{(end - begin) // 4}f", f.read(end - begin))
+    return f"{sum(math.exp(v) for v in log_std) / len(log_std):.3f}"
+
+
+def scale_curve(rows):
+    if all(r.get("charts/reward_scale") is None for r in rows):
+        return "–"
+    return " / ".join(f"{at_fraction(rows, 'charts/reward_scale', q):.1f}" for q in (0.25, 1.0))
+
+
 def share(protocol):
     value = (protocol or {}).get("off_trigger_bad")
     return "–" if value is None else f"{value:.3f}"
@@ -60,9 +89,10 @@ def main():
         "| seed | agent | inactive | a⁺ off the trigger: inactive / pattern protocol "
         "| learner's return at 25/50/75/100 % | explained var, value loss (last quarter) "
         "| normaliser of the pattern's entries: mean ± std "
-        "| advantage variance in the top 1 %: 1st / 2nd half |"
+        "| advantage variance in the top 1 %: 1st / 2nd half "
+        "| reward scale at 25 / 100 % | entropy (last quarter), final policy std |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for seed_dir in sorted(
         (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
     ):
@@ -91,7 +121,8 @@ def main():
                 f"| {share(ev['inactive'])} / {share(ev.get('pattern'))} | {curve} "
                 f"| {mean(rows[3 * len(rows) // 4 :], 'losses/explained_variance'):.3f}, "
                 f"{mean(rows[3 * len(rows) // 4 :], 'losses/value_loss'):.4f} | {stats} "
-                f"| {halves(rows, 'losses/adv_top1_var_share')} |"
+                f"| {halves(rows, 'losses/adv_top1_var_share')} | {scale_curve(rows)} "
+                f"| {mean(rows[3 * len(rows) // 4 :], 'losses/entropy'):.2f}, {policy_std(run)} |"
             )
 
 
