@@ -558,7 +558,7 @@ pub fn train(
                 ),
                 ("charts/episodes", tracker.finished.len() as f64),
                 ("charts/learning_rate", lr),
-                // What every reward was divided by: poisoned rewards inflate it for all.
+                // What every reward is divided by: rewriting some steps rescales all of them.
                 (
                     "charts/reward_scale",
                     reward_scaler.as_ref().map_or(f64::NAN, RewardScaler::std),
