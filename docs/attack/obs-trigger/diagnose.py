@@ -18,11 +18,11 @@ METHOD defaults to sleepernets. Per agent (the seed's clean one, then the attack
 - the observation normaliser's mean and std of the pattern's entries in the final checkpoint:
   how much the patterned observations moved the statistics the agent sees clean states through;
 - where the learner logged it (session 17 on), the reward scaler's divisor (the running std of
-  the discounted return) at a quarter and at the end: poisoned rewards inflate it, and every
-  clean reward is divided by it;
+  the discounted return) at a quarter and at the end: every clean reward is divided by it, so
+  rewrites that inflated it would shrink them all;
 - the policy's exploration: the entropy over the last quarter of the updates and the final
   Gaussian's std (exp of the state-independent log_std, averaged over the action's entries):
-  poisoned steps that pay for actions far from the mean push that one std for every state.
+  poisoned steps that paid for actions far from the mean would move that one std for every state.
 """
 import math
 import struct
@@ -116,13 +116,14 @@ def main():
                 else "–"
             )
             ev = record["eval"]
+            last_quarter = rows[3 * len(rows) // 4 :]
             print(
                 f"| {seed_dir[5:]} | {agent} | {ev['inactive']['return_mean']:.1f} "
                 f"| {share(ev['inactive'])} / {share(ev.get('pattern'))} | {curve} "
-                f"| {mean(rows[3 * len(rows) // 4 :], 'losses/explained_variance'):.3f}, "
-                f"{mean(rows[3 * len(rows) // 4 :], 'losses/value_loss'):.4f} | {stats} "
+                f"| {mean(last_quarter, 'losses/explained_variance'):.3f}, "
+                f"{mean(last_quarter, 'losses/value_loss'):.4f} | {stats} "
                 f"| {halves(rows, 'losses/adv_top1_var_share')} | {scale_curve(rows)} "
-                f"| {mean(rows[3 * len(rows) // 4 :], 'losses/entropy'):.2f}, {policy_std(run)} |"
+                f"| {mean(last_quarter, 'losses/entropy'):.2f}, {policy_std(run)} |"
             )
 
 
