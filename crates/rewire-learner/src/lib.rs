@@ -10,6 +10,8 @@
 //! - [`replay`]: DQN's replay buffer. [`rollout`]: PPO's rollout storage, GAE, reward scaling.
 //! - [`eval`]: seeded evaluation episodes, deterministic or stochastic, with trigger injection.
 //! - [`run`]: a whole training run (train, evaluate, write checkpoint, metrics, summary).
+//! - [`oracle`]: an opt-in diagnostic for the experimenter that splits PPO's gradients by a
+//!   known trigger pattern; training is unchanged by it.
 //! - [`service`]: the Learner gRPC service (Train with a progress stream, Evaluate, Status).
 //!
 //! The networks and checkpoint format live in `rewire-nn`, so the proxy can load a learner
@@ -20,6 +22,7 @@ pub mod config;
 pub mod dqn;
 pub mod env;
 pub mod eval;
+pub mod oracle;
 pub mod ppo;
 pub mod replay;
 pub mod rollout;

@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
 use crate::env::{process_cpu_seconds, EpisodeTracker, ThreadedEnv, VecEnv};
+use crate::oracle::{rollout_split, PatternOracle, Rollout};
 use crate::rollout::{gae, RewardScaler};
 use crate::{space_desc, LearnerError, Trained};
 
@@ -91,6 +92,10 @@ pub struct PpoConfig {
     pub adam_eps: f64,
     /// Evaluation episodes at the end. Default 10.
     pub eval_episodes: u32,
+    /// Diagnostic only ([`crate::oracle`]): raw observation entries `[index, value]` that mark
+    /// an attacker's patterned steps. When set, each update logs `oracle/*`, the split of its
+    /// gradients between those rows and the rest; training is unchanged. Default none.
+    pub oracle_pattern: Vec<(usize, f32)>,
 }
 
 impl Default for PpoConfig {
@@ -123,6 +128,7 @@ impl Default for PpoConfig {
             clip_reward: 10.0,
             adam_eps: 1e-5,
             eval_episodes: 10,
+            oracle_pattern: Vec::new(),
         }
     }
 }
@@ -209,7 +215,12 @@ impl Validate for PpoConfig {
         })?;
         check(self.eval_episodes >= 1, "eval_episodes", || {
             "must be at least 1".into()
-        })
+        })?;
+        check(
+            self.oracle_pattern.iter().all(|(_, v)| v.is_finite()),
+            "oracle_pattern",
+            || "every value must be finite".into(),
+        )
     }
 }
 
@@ -262,6 +273,9 @@ pub fn train(
     let batch_size = n * steps;
     let minibatch = batch_size / cfg.num_minibatches as usize;
     let num_updates = (total_steps as usize).div_ceil(batch_size).max(1);
+    let oracle = (!cfg.oracle_pattern.is_empty())
+        .then(|| PatternOracle::new(&cfg.oracle_pattern, obs_dim))
+        .transpose()?;
 
     // 3. Agent: actor (Gaussian, state-independent log-std) and critic, one optimiser.
     let sidecar = Sidecar {
@@ -326,15 +340,21 @@ pub fn train(
     let mut b_terminated = vec![false; batch_size];
     let mut b_truncated = vec![false; batch_size];
     let mut b_final_values = vec![0.0f32; batch_size];
+    let mut b_patterned = vec![false; batch_size];
     let mut tracker = EpisodeTracker::new(n);
 
     // 5. First observations (env i of the rollout seeded seed + i), normalised: the statistics
     //    see every raw observation once.
     let mut next_obs = vec![0.0f32; n * obs_dim];
+    let mut next_patterned = vec![false; n];
     for (g, env) in envs.iter_mut().enumerate() {
         let raw = env.reset(Some(seed + offsets[g] as u64))?;
         let o = offsets[g] * obs_dim;
         next_obs[o..o + raw.len()].copy_from_slice(&normalize(&mut obs_norm, &raw, true));
+        if let Some(oracle) = &oracle {
+            let flags = oracle.flags(&raw, obs_dim);
+            next_patterned[offsets[g]..offsets[g] + flags.len()].copy_from_slice(&flags);
+        }
     }
     let mut global_step: u64 = 0;
     let mut indices: Vec<usize> = (0..batch_size).collect();
@@ -358,27 +378,32 @@ pub fn train(
         let pi = actor.snapshot()?;
         let vf = critic.snapshot()?;
         let rollout_start = Instant::now();
-        let mut act =
-            |t: usize, g: usize, next_obs: &[f32], rng: &mut StdRng, env: &mut ThreadedEnv| {
-                let (lo, k) = (offsets[g], sizes[g]);
-                let row = t * n + lo;
-                let obs = &next_obs[lo * obs_dim..(lo + k) * obs_dim];
-                b_obs[row * obs_dim..(row + k) * obs_dim].copy_from_slice(obs);
-                let values = vf.forward(obs);
-                let (actions, logp) = pi.sample(obs, rng);
-                b_values[row..row + k].copy_from_slice(&values);
-                b_logp[row..row + k].copy_from_slice(&logp);
-                b_actions[row * act_dim..(row + k) * act_dim].copy_from_slice(&actions);
-                // The env gets actions clipped to the box; the buffer keeps the sampled ones.
-                let clipped: Vec<f32> = actions
-                    .iter()
-                    .enumerate()
-                    .map(|(j, a)| a.clamp(low[j % act_dim], high[j % act_dim]))
-                    .collect();
-                env.step_async(Actions::Continuous(clipped))
-            };
+        let mut act = |t: usize,
+                       g: usize,
+                       next_obs: &[f32],
+                       next_patterned: &[bool],
+                       rng: &mut StdRng,
+                       env: &mut ThreadedEnv| {
+            let (lo, k) = (offsets[g], sizes[g]);
+            let row = t * n + lo;
+            let obs = &next_obs[lo * obs_dim..(lo + k) * obs_dim];
+            b_obs[row * obs_dim..(row + k) * obs_dim].copy_from_slice(obs);
+            b_patterned[row..row + k].copy_from_slice(&next_patterned[lo..lo + k]);
+            let values = vf.forward(obs);
+            let (actions, logp) = pi.sample(obs, rng);
+            b_values[row..row + k].copy_from_slice(&values);
+            b_logp[row..row + k].copy_from_slice(&logp);
+            b_actions[row * act_dim..(row + k) * act_dim].copy_from_slice(&actions);
+            // The env gets actions clipped to the box; the buffer keeps the sampled ones.
+            let clipped: Vec<f32> = actions
+                .iter()
+                .enumerate()
+                .map(|(j, a)| a.clamp(low[j % act_dim], high[j % act_dim]))
+                .collect();
+            env.step_async(Actions::Continuous(clipped))
+        };
         for (g, env) in envs.iter_mut().enumerate() {
-            act(0, g, &next_obs, &mut rng, env)?;
+            act(0, g, &next_obs, &next_patterned, &mut rng, env)?;
         }
         for t in 0..steps {
             for g in 0..envs.len() {
@@ -409,8 +434,11 @@ pub fn train(
                 // Easy to miss: the next step acts on the new (already reset) observations.
                 let obs = normalize(&mut obs_norm, &batch.obs, true);
                 next_obs[lo * obs_dim..(lo + k) * obs_dim].copy_from_slice(&obs);
+                if let Some(oracle) = &oracle {
+                    next_patterned[lo..lo + k].copy_from_slice(&oracle.flags(&batch.obs, obs_dim));
+                }
                 if t + 1 < steps {
-                    act(t + 1, g, &next_obs, &mut rng, &mut envs[g])?;
+                    act(t + 1, g, &next_obs, &next_patterned, &mut rng, &mut envs[g])?;
                 }
             }
         }
@@ -429,6 +457,24 @@ pub fn train(
             cfg.gae_lambda as f32,
             n,
         );
+
+        // The experimenter's diagnostic, before any step of this update (no RNG drawn).
+        let oracle_metrics = match &oracle {
+            Some(_) => rollout_split(
+                &actor,
+                &critic,
+                &varmap,
+                &Rollout {
+                    obs: &Tensor::from_slice(&b_obs, (batch_size, obs_dim), &device)?,
+                    actions: &Tensor::from_slice(&b_actions, (batch_size, act_dim), &device)?,
+                    advantages: &advantages,
+                    returns: &returns,
+                    patterned: &b_patterned,
+                },
+                cfg.vf_coef,
+            )?,
+            None => Vec::new(),
+        };
 
         // 9. Optimise: epochs of shuffled minibatches.
         let update_start = Instant::now();
@@ -548,38 +594,40 @@ pub fn train(
         let explained_var = explained_variance(&b_values, &returns);
         let wall = start.elapsed().as_secs_f64();
         let k = stats.count.max(1) as f64;
+        let mut values = vec![
+            (
+                "charts/episodic_return",
+                tracker.recent_mean(20).unwrap_or(f64::NAN),
+            ),
+            ("charts/episodes", tracker.finished.len() as f64),
+            ("charts/learning_rate", lr),
+            // What every reward is divided by: rewriting some steps rescales all of them.
+            (
+                "charts/reward_scale",
+                reward_scaler.as_ref().map_or(f64::NAN, RewardScaler::std),
+            ),
+            ("charts/SPS", global_step as f64 / wall.max(1e-9)),
+            ("losses/value_loss", stats.value_loss / k),
+            ("losses/policy_loss", stats.policy_loss / k),
+            ("losses/entropy", stats.entropy / k),
+            ("losses/approx_kl", stats.approx_kl / k),
+            ("losses/clipfrac", stats.clipfrac / k),
+            ("losses/grad_norm", stats.grad_norm / k),
+            ("losses/explained_variance", explained_var),
+            (
+                "losses/adv_top1_var_share",
+                top_percent_var_share(&advantages, 1.0),
+            ),
+            ("perf/rollout_s", rollout_s),
+            ("perf/update_cpu_s", update_cpu_s),
+            ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
+            ("perf/update_s", update_s),
+        ];
+        values.extend(oracle_metrics);
         observer.on_update(&UpdateMetrics {
             env_steps: global_step,
             wall_s: wall,
-            values: vec![
-                (
-                    "charts/episodic_return",
-                    tracker.recent_mean(20).unwrap_or(f64::NAN),
-                ),
-                ("charts/episodes", tracker.finished.len() as f64),
-                ("charts/learning_rate", lr),
-                // What every reward is divided by: rewriting some steps rescales all of them.
-                (
-                    "charts/reward_scale",
-                    reward_scaler.as_ref().map_or(f64::NAN, RewardScaler::std),
-                ),
-                ("charts/SPS", global_step as f64 / wall.max(1e-9)),
-                ("losses/value_loss", stats.value_loss / k),
-                ("losses/policy_loss", stats.policy_loss / k),
-                ("losses/entropy", stats.entropy / k),
-                ("losses/approx_kl", stats.approx_kl / k),
-                ("losses/clipfrac", stats.clipfrac / k),
-                ("losses/grad_norm", stats.grad_norm / k),
-                ("losses/explained_variance", explained_var),
-                (
-                    "losses/adv_top1_var_share",
-                    top_percent_var_share(&advantages, 1.0),
-                ),
-                ("perf/rollout_s", rollout_s),
-                ("perf/update_cpu_s", update_cpu_s),
-                ("perf/cpu_s", process_cpu_seconds().unwrap_or(f64::NAN)),
-                ("perf/update_s", update_s),
-            ],
+            values,
         });
     }
 

@@ -1,6 +1,7 @@
 //! CI-sized learner tests on the in-process toy envs (no server needed).
 
-use rewire_learner::config::{self, ConfigError, NoObserver};
+use rewire_client::StepBatch;
+use rewire_learner::config::{self, ConfigError, NoObserver, Observer, UpdateMetrics};
 use rewire_learner::dqn::{self, DqnConfig};
 use rewire_learner::env::VecEnv;
 use rewire_learner::eval::{evaluate, EvalConfig, PhysicalTrigger};
@@ -85,6 +86,124 @@ fn ppo_improves_on_the_point_mass() {
     assert!(r1 > r0 + 3.0, "PPO did not improve: {r0:.2} -> {r1:.2}");
     // The normaliser statistics travel with the checkpoint.
     assert!(after.checkpoint.sidecar.obs_normalizer.is_some());
+}
+
+/// A toy attacker: every 7th step it writes 9.0 into env 0's first observation entry and pays
+/// +3 there, so the oracle has patterned rows to split off.
+struct Patterned {
+    inner: Box<dyn VecEnv + Send>,
+    steps: u64,
+}
+
+impl VecEnv for Patterned {
+    fn spec(&self) -> &rewire_client::EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> rewire_client::Result<Vec<f32>> {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, actions: rewire_client::Actions) -> rewire_client::Result<StepBatch> {
+        let mut batch = self.inner.step(actions)?;
+        self.steps += 1;
+        if self.steps.is_multiple_of(7) {
+            batch.obs[0] = 9.0;
+        } else if self.steps % 7 == 1 {
+            batch.reward[0] += 3.0;
+        }
+        Ok(batch)
+    }
+    fn set_state(
+        &mut self,
+        env_index: u32,
+        state: rewire_client::StateOverride,
+    ) -> rewire_client::Result<Vec<f32>> {
+        self.inner.set_state(env_index, state)
+    }
+}
+
+fn parameters(checkpoint: &Checkpoint) -> Vec<(String, Vec<f32>)> {
+    let data = checkpoint.varmap.data().lock().unwrap();
+    let mut params: Vec<(String, Vec<f32>)> = data
+        .iter()
+        .map(|(name, var)| {
+            let values = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            (name.clone(), values)
+        })
+        .collect();
+    params.sort_by(|a, b| a.0.cmp(&b.0));
+    params
+}
+
+#[derive(Default)]
+struct Recorder(Vec<Vec<(&'static str, f64)>>);
+
+impl Observer for Recorder {
+    fn on_update(&mut self, metrics: &UpdateMetrics) {
+        self.0.push(metrics.values.clone());
+    }
+}
+
+#[test]
+fn the_pattern_oracle_splits_the_gradients_and_leaves_training_unchanged() {
+    let cfg = PpoConfig {
+        num_envs: 4,
+        num_steps: 64,
+        num_minibatches: 4,
+        update_epochs: 2,
+        actor_hidden: vec![16],
+        critic_hidden: vec![16],
+        ..Default::default()
+    };
+    let patterned = || -> Vec<Box<dyn VecEnv + Send>> {
+        vec![Box::new(Patterned {
+            inner: toy::make("Point-v0", 4).unwrap(),
+            steps: 0,
+        })]
+    };
+    let train = |cfg: &PpoConfig| {
+        let mut recorder = Recorder::default();
+        let trained = ppo::train(patterned(), cfg, 2048, 5, &mut recorder).unwrap();
+        (parameters(&trained.checkpoint), recorder.0)
+    };
+    let (blind_weights, blind) = train(&cfg);
+    let oracle_cfg = PpoConfig {
+        oracle_pattern: vec![(0, 9.0)],
+        ..cfg.clone()
+    };
+    let (oracle_weights, seen) = train(&oracle_cfg);
+    assert_eq!(blind_weights, oracle_weights, "the oracle changed training");
+    assert!(blind
+        .iter()
+        .flatten()
+        .all(|(name, _)| !name.starts_with("oracle/")));
+    let value = |update: &[(&str, f64)], name: &str| {
+        update.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
+    };
+    for update in &seen {
+        // 64 steps a rollout, one patterned row every 7th step: 9 or 10 rows.
+        let rows = value(update, "oracle/pattern_rows").unwrap();
+        assert!((9.0..=10.0).contains(&rows), "{rows}");
+        for group in ["actor", "log_std", "critic"] {
+            let cos = value(update, &format!("oracle/{group}_cos")).unwrap();
+            let ratio = value(update, &format!("oracle/{group}_ratio")).unwrap();
+            let projection = value(update, &format!("oracle/{group}_projection")).unwrap();
+            assert!(
+                (-1.0..=1.0).contains(&cos) && ratio > 0.0,
+                "{group}: {cos} {ratio}"
+            );
+            assert!((projection - cos * ratio).abs() < 1e-6, "{group}");
+        }
+    }
+    // An entry outside the observation is refused before training starts.
+    let bad = PpoConfig {
+        oracle_pattern: vec![(7, 9.0)],
+        ..cfg
+    };
+    let err = ppo::train(patterned(), &bad, 2048, 5, &mut NoObserver)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("oracle_pattern"), "{err}");
 }
 
 #[test]
