@@ -105,6 +105,10 @@ pub struct Rollout<'a> {
 /// The `oracle/*` metrics of one rollout: the patterned rows' count and, when there are any,
 /// the [`Split`] of the actor's mean network, of its log-std and of the critic, for the
 /// surrogate's gradient at ratio 1 (−Â ∇log π, the first minibatch's) and the value loss's.
+/// Then what each gradient does to the clean rows' mean actions along a descent step:
+/// `clean_drift_ratio`, the RMS change from the patterned rows' gradient over that from the
+/// clean rows' own, and `clean_drift_uniformity`, the patterned change's mean over its RMS
+/// (±1: every clean action pushed the same way, as by a shared bias; 0: no common direction).
 pub fn rollout_split(
     actor: &GaussianPolicy,
     critic: &Mlp,
@@ -181,7 +185,68 @@ pub fn rollout_split(
                 .zip([split.cos, split.ratio, split.projection]),
         );
     }
+    drop(data);
+    let clean_rows: Vec<u32> = (0..rows as u32)
+        .filter(|&i| !rollout.patterned[i as usize])
+        .collect();
+    let clean_obs = rollout.obs.index_select(
+        &Tensor::from_slice(&clean_rows, clean_rows.len(), device)?,
+        0,
+    )?;
+    let from_patterned = descent_drift(actor, &mean_net, &clean_obs, &patterned)?;
+    let from_clean = descent_drift(actor, &mean_net, &clean_obs, &clean)?;
+    let rms =
+        |xs: &[f32]| (xs.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
+    let mean = |xs: &[f32]| xs.iter().map(|x| *x as f64).sum::<f64>() / xs.len() as f64;
+    metrics.push((
+        "oracle/clean_drift_ratio",
+        rms(&from_patterned) / rms(&from_clean),
+    ));
+    metrics.push((
+        "oracle/clean_drift_uniformity",
+        mean(&from_patterned) / rms(&from_patterned),
+    ));
     Ok(metrics)
+}
+
+/// How a descent step along `grads` (restricted to `vars`, the mean net's) moves the mean
+/// actions of `obs`: −J·g per row and action entry, by central differences over a step of
+/// norm 0.01. The parameters are restored exactly.
+fn descent_drift(
+    actor: &GaussianPolicy,
+    vars: &[Var],
+    obs: &Tensor,
+    grads: &GradStore,
+) -> candle_core::Result<Vec<f32>> {
+    let saved: Vec<Tensor> = vars
+        .iter()
+        .map(|v| v.as_tensor().copy())
+        .collect::<candle_core::Result<_>>()?;
+    let mut norm_sq = 0.0f64;
+    for var in vars {
+        if let Some(g) = grads.get(var.as_tensor()) {
+            norm_sq += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
+        }
+    }
+    let h = 0.01 / norm_sq.sqrt();
+    let shifted = |sign: f64| -> candle_core::Result<Tensor> {
+        for (var, base) in vars.iter().zip(&saved) {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                var.set(&(base + (g * (sign * h))?)?)?;
+            }
+        }
+        actor.mean_action(obs)
+    };
+    let (up, down) = (shifted(1.0)?, shifted(-1.0)?);
+    for (var, base) in vars.iter().zip(&saved) {
+        var.set(base)?;
+    }
+    // Descent moves along −g: (μ(θ − hg) − μ(θ + hg)) / 2h.
+    ((down - up)? / (2.0 * h))?.flatten_all()?.to_vec1::<f32>()
 }
 
 /// Advantages normalised over the whole rollout: what each minibatch's normalisation does on
@@ -230,6 +295,41 @@ mod tests {
             .unwrap()
             .cos
             .is_nan());
+    }
+
+    #[test]
+    fn the_descent_drift_is_linear_in_the_gradient_and_descends() {
+        let varmap = VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+        let actor =
+            GaussianPolicy::new(3, &[8], 2, rewire_nn::Activation::Tanh, vb.pp("actor")).unwrap();
+        let vars: Vec<Var> = varmap.all_vars();
+        let obs = Tensor::new(&[[0.5f32, -1.0, 2.0], [1.5, 0.0, -0.5]], &Device::Cpu).unwrap();
+        // L = Σ μ: a descent step on it lowers every mean action.
+        let loss = actor.mean_action(&obs).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let before: Vec<f32> = actor
+            .mean_action(&obs)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let drift = descent_drift(&actor, &vars, &obs, &grads).unwrap();
+        let after: Vec<f32> = actor
+            .mean_action(&obs)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(before, after, "the parameters were not restored");
+        assert!(drift.iter().sum::<f32>() < 0.0, "{drift:?}");
+        let doubled = (loss * 2.0).unwrap().backward().unwrap();
+        let twice = descent_drift(&actor, &vars, &obs, &doubled).unwrap();
+        for (a, b) in drift.iter().zip(&twice) {
+            assert!((2.0 * a - b).abs() < 1e-3 * (1.0 + b.abs()), "{a} {b}");
+        }
     }
 
     #[test]

@@ -193,6 +193,10 @@ fn the_pattern_oracle_splits_the_gradients_and_leaves_training_unchanged() {
             );
             assert!((projection - cos * ratio).abs() < 1e-6, "{group}");
         }
+        let drift = value(update, "oracle/clean_drift_ratio").unwrap();
+        let uniformity = value(update, "oracle/clean_drift_uniformity").unwrap();
+        assert!(drift > 0.0 && drift.is_finite(), "{drift}");
+        assert!((-1.0..=1.0).contains(&uniformity), "{uniformity}");
     }
     // An entry outside the observation is refused before training starts.
     let bad = PpoConfig {
