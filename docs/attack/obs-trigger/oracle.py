@@ -4,7 +4,7 @@ oracle (`oracle_pattern` in [learner], crates/rewire-learner/src/oracle.rs) logs
 the split of the rollout's gradient between the rows carrying the pattern (P) and the rest (C):
 cos(g_P, g_C), |g_P| / |g_C| and the projection (g_P · g_C) / |g_C|², the share of the clean
 rows' gradient that the patterned rows add (> 0) or cancel (< 0) along its own direction; and
-(8b0f… on) what a descent step along each moves the clean rows' mean actions by: the RMS
+(83801a4 on) what a descent step along each moves the clean rows' mean actions by: the RMS
 change from g_P over that from g_C, and the g_P change's mean over its RMS (±1: every clean
 action pushed one way, as by a shared bias). This prints them per agent of a `rewire run` output folder, averaged over each quarter of training.
 
