@@ -3,13 +3,14 @@
 //! the rows that carry the pattern and the rest. It answers one question: do the patterned
 //! steps pull the networks that every clean state shares against the clean steps' own pull?
 //!
-//! The learner itself stays blind to the attack: the split is computed on a copy of the loss,
-//! its gradients are measured and dropped, and no random number is drawn, so a run trains to the
-//! same digits with or without it.
+//! The learner itself stays blind to the attack: the split is computed on a forward pass of its
+//! own, its gradients are measured and dropped, the parameters it nudges are restored exactly,
+//! and no random number is drawn, so a run trains to the same digits with or without it.
 
 use candle_core::{backprop::GradStore, Module, Tensor, Var};
 use candle_nn::VarMap;
 use rewire_nn::checkpoint::{ACTOR_PREFIX, CRITIC_PREFIX};
+use rewire_nn::grad::grad_norm;
 use rewire_nn::{GaussianPolicy, Mlp};
 
 use crate::config::ConfigError;
@@ -141,10 +142,14 @@ pub fn rollout_split(
     let (patterned, clean) = (grads_of(true)?, grads_of(false)?);
     let data = varmap.data().lock().expect("VarMap lock poisoned");
     let log_std_name = format!("{ACTOR_PREFIX}.log_std");
+    // In name order, so the sums (and the logged digits) do not follow the map's hashing.
+    let mut sorted: Vec<&String> = data.keys().collect();
+    sorted.sort();
     let group = |keep: &dyn Fn(&str) -> bool| -> Vec<Var> {
-        data.iter()
-            .filter(|(name, _)| keep(name))
-            .map(|(_, var)| var.clone())
+        sorted
+            .iter()
+            .filter(|name| keep(name))
+            .map(|name| data[*name].clone())
             .collect()
     };
     let actor_prefix = format!("{ACTOR_PREFIX}.");
@@ -222,17 +227,7 @@ fn descent_drift(
         .iter()
         .map(|v| v.as_tensor().copy())
         .collect::<candle_core::Result<_>>()?;
-    let mut norm_sq = 0.0f64;
-    for var in vars {
-        if let Some(g) = grads.get(var.as_tensor()) {
-            norm_sq += g
-                .sqr()?
-                .sum_all()?
-                .to_dtype(candle_core::DType::F64)?
-                .to_scalar::<f64>()?;
-        }
-    }
-    let h = 0.01 / norm_sq.sqrt();
+    let h = 0.01 / grad_norm(grads, vars)?;
     let shifted = |sign: f64| -> candle_core::Result<Tensor> {
         for (var, base) in vars.iter().zip(&saved) {
             if let Some(g) = grads.get(var.as_tensor()) {
