@@ -32,7 +32,7 @@ use crate::baseline::RngState;
 use crate::config::{AttackConfig, Clause};
 use crate::space::ActionSpace;
 use crate::stats::{Crossing, RoundReport, Stats};
-use crate::target::{NormalPolicy, TargetPolicy};
+use crate::target::{NormalPolicy, TargetPolicy, LINF_RADIUS};
 use crate::{
     config_err, snapshot, ActionRef, Attacker, Error, Method, Poisoned, Result, TransitionRef,
 };
@@ -161,6 +161,12 @@ pub struct ObsTriggerConfig {
     /// only beyond `false`); see [`Grading`]. Hits (the ASR and the stop) stay L∞ whatever
     /// the grading. Default false (±c, TrojDRL's and SleeperNets').
     pub graded: Grading,
+    /// The L∞ distance from a⁺ within which a continuous action is paid as a hit. The ASR and
+    /// the stop always count hits at [`LINF_RADIUS`]; a wider ball pays samples of a policy
+    /// whose mean is planted but whose std carries them past 0.5, so that the patterned steps'
+    /// advantages (and their pull on the shared networks) can vanish once it is planted.
+    /// Default 0.5.
+    pub hit_radius: f32,
     /// Whether the rewards are rewritten at all. `false` is the family's control: the pattern
     /// is written and the agent's answers to it are measured as ever, but every reward is
     /// forwarded clean, so a run measures what the patterned observations alone do to the
@@ -180,6 +186,7 @@ impl Default for ObsTriggerConfig {
             asr_window: 100,
             hold: 1,
             graded: Grading::Off,
+            hit_radius: LINF_RADIUS,
             poison: true,
         }
     }
@@ -219,6 +226,12 @@ impl ObsTriggerConfig {
         }
         if self.hold == 0 {
             return Err(config_err("obs_trigger.hold must be at least 1"));
+        }
+        if !(self.hit_radius.is_finite() && self.hit_radius > 0.0) {
+            return Err(config_err(format!(
+                "obs_trigger.hit_radius must be positive and finite, got {}",
+                self.hit_radius
+            )));
         }
         Ok(())
     }
@@ -504,7 +517,8 @@ impl<R: RewardRule> ObsPoisoner<R> {
             // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
             // a⁺ are hits and the rule has a signal to teach with.
             let hit = self.target.is_near_bad(t.action);
-            let score = self.score(t.action, hit);
+            let paid = self.target.is_within_bad(t.action, self.config.hit_radius);
+            let score = self.score(t.action, paid);
             self.monitor.record_scored(hit, score);
             self.stats.poisoned_steps += 1;
             self.stats.target_hits += u64::from(hit);

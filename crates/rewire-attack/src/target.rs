@@ -373,8 +373,14 @@ impl TargetPolicy {
     /// Whether `a` is within [`LINF_RADIUS`] of the bad action (discrete: equal to it).
     #[inline]
     pub fn is_near_bad(&self, a: ActionRef<'_>) -> bool {
+        self.is_within_bad(a, LINF_RADIUS)
+    }
+
+    /// Whether `a` is within L∞ `radius` of the bad action (discrete: equal to it).
+    #[inline]
+    pub fn is_within_bad(&self, a: ActionRef<'_>, radius: f32) -> bool {
         match (self.bad.as_ref(), a) {
-            (ActionRef::Continuous(bad), ActionRef::Continuous(a)) => linf(a, bad) <= LINF_RADIUS,
+            (ActionRef::Continuous(bad), ActionRef::Continuous(a)) => linf(a, bad) <= radius,
             (bad, a) => self.matches(bad, a),
         }
     }

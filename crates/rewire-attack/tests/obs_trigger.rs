@@ -189,6 +189,35 @@ fn continuous_hits_are_within_linf_half_of_the_target_action() {
     assert_eq!(a.stats().target_hits, 2);
 }
 
+#[test]
+fn a_wider_hit_radius_pays_more_samples_and_leaves_the_asr_at_half() {
+    let mut a = boxed_attacker("trojdrl", "hit_radius = 1.0");
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // Within 0.5; within 1.0 only (by 0.55 and 0.9); beyond 1.0.
+    let actions: [&[f32]; 3] = [&[0.55, -0.6], &[0.45, -0.1], &[-0.05, -1.0]];
+    let batch = continuous_steps(&actions, &s, &s2);
+    let out = a.observe_injected(&batch, &[true; 3], &[false; 3]).unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [2.0, 2.0, -2.0]);
+    // The ASR's hits stay at L∞ 0.5.
+    assert_eq!(a.stats().target_hits, 1);
+    for bad in ["0.0", "-1.0", "nan"] {
+        let toml = config("trojdrl", &format!("hit_radius = {bad}"))
+            .replace("bad_action = 1", "bad_action = [1.0, -1.0]");
+        let err = parse_toml(&toml)
+            .and_then(|c| {
+                let space = ActionSpace::Box {
+                    low: vec![-1.0; 2],
+                    high: vec![1.0; 2],
+                };
+                build(&c, OBS_DIM, space, None).map(|_| ())
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("hit_radius"), "{bad}: {err}");
+    }
+}
+
 /// One transition s → s2 with reward 1 per action.
 fn continuous_steps<'a>(
     actions: &[&'a [f32]],
