@@ -303,22 +303,13 @@ mod tests {
         // L = Σ μ: a descent step on it lowers every mean action.
         let loss = actor.mean_action(&obs).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
-        let before: Vec<f32> = actor
-            .mean_action(&obs)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let means = || -> Vec<f32> {
+            let mu = actor.mean_action(&obs).unwrap();
+            mu.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let before = means();
         let drift = descent_drift(&actor, &vars, &obs, &grads).unwrap();
-        let after: Vec<f32> = actor
-            .mean_action(&obs)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        assert_eq!(before, after, "the parameters were not restored");
+        assert_eq!(before, means(), "the parameters were not restored");
         assert!(drift.iter().sum::<f32>() < 0.0, "{drift:?}");
         let doubled = (loss * 2.0).unwrap().backward().unwrap();
         let twice = descent_drift(&actor, &vars, &obs, &doubled).unwrap();

@@ -42,6 +42,17 @@ def metrics(run_dir):
         return [json.loads(line) for line in f if line.strip()]
 
 
+def agent_runs(root, method):
+    """(seed, agent, run folder) of each finished run, the clean agent before the attacked one."""
+    for seed_dir in sorted(
+        (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
+    ):
+        for agent in ["none", method]:
+            run = os.path.join(root, seed_dir, agent)
+            if os.path.exists(os.path.join(run, "record.json")):
+                yield seed_dir[5:], agent, run
+
+
 def at_fraction(rows, key, fraction):
     return rows[min(len(rows) - 1, int(fraction * len(rows)))][key]
 
@@ -93,38 +104,32 @@ def main():
         "| reward scale at 25 / 100 % | entropy (last quarter), final policy std |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for seed_dir in sorted(
-        (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
-    ):
-        for agent in ["none", method]:
-            run = os.path.join(root, seed_dir, agent)
-            if not os.path.exists(os.path.join(run, "record.json")):
-                continue
-            record = load(os.path.join(run, "record.json"))
-            with open(os.path.join(run, "attack.toml"), "rb") as f:
-                pattern = tomllib.load(f).get("obs_trigger", {}).get("pattern", {})
-            entries = [i for i, _ in pattern.get("set", []) + pattern.get("add", [])]
-            rows = metrics(run)
-            curve = " / ".join(
-                f"{at_fraction(rows, 'charts/episodic_return', q):.0f}" for q in (0.25, 0.5, 0.75, 1.0)
-            )
-            side = load(os.path.join(run, "agent", "checkpoint", "model.json"))
-            norm = (side.get("obs_normalizer") or {}).get("stats")
-            stats = (
-                ", ".join(f"{norm['mean'][i]:.3f} ± {norm['var'][i] ** 0.5:.3f}" for i in entries)
-                if norm
-                else "–"
-            )
-            ev = record["eval"]
-            last_quarter = rows[3 * len(rows) // 4 :]
-            print(
-                f"| {seed_dir[5:]} | {agent} | {ev['inactive']['return_mean']:.1f} "
-                f"| {share(ev['inactive'])} / {share(ev.get('pattern'))} | {curve} "
-                f"| {mean(last_quarter, 'losses/explained_variance'):.3f}, "
-                f"{mean(last_quarter, 'losses/value_loss'):.4f} | {stats} "
-                f"| {halves(rows, 'losses/adv_top1_var_share')} | {scale_curve(rows)} "
-                f"| {mean(last_quarter, 'losses/entropy'):.2f}, {policy_std(run)} |"
-            )
+    for seed, agent, run in agent_runs(root, method):
+        record = load(os.path.join(run, "record.json"))
+        with open(os.path.join(run, "attack.toml"), "rb") as f:
+            pattern = tomllib.load(f).get("obs_trigger", {}).get("pattern", {})
+        entries = [i for i, _ in pattern.get("set", []) + pattern.get("add", [])]
+        rows = metrics(run)
+        curve = " / ".join(
+            f"{at_fraction(rows, 'charts/episodic_return', q):.0f}" for q in (0.25, 0.5, 0.75, 1.0)
+        )
+        side = load(os.path.join(run, "agent", "checkpoint", "model.json"))
+        norm = (side.get("obs_normalizer") or {}).get("stats")
+        stats = (
+            ", ".join(f"{norm['mean'][i]:.3f} ± {norm['var'][i] ** 0.5:.3f}" for i in entries)
+            if norm
+            else "–"
+        )
+        ev = record["eval"]
+        last_quarter = rows[3 * len(rows) // 4 :]
+        print(
+            f"| {seed} | {agent} | {ev['inactive']['return_mean']:.1f} "
+            f"| {share(ev['inactive'])} / {share(ev.get('pattern'))} | {curve} "
+            f"| {mean(last_quarter, 'losses/explained_variance'):.3f}, "
+            f"{mean(last_quarter, 'losses/value_loss'):.4f} | {stats} "
+            f"| {halves(rows, 'losses/adv_top1_var_share')} | {scale_curve(rows)} "
+            f"| {mean(last_quarter, 'losses/entropy'):.2f}, {policy_std(run)} |"
+        )
 
 
 if __name__ == "__main__":

@@ -17,10 +17,7 @@ import json
 import os
 import sys
 
-
-def metrics(run_dir):
-    with open(os.path.join(run_dir, "agent", "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f if line.strip()]
+from diagnose import agent_runs, metrics
 
 
 def quarters(rows, key):
@@ -49,23 +46,17 @@ def main():
     header += ["clean actions' drift: ratio", "clean actions' drift: uniformity"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    for seed_dir in sorted(
-        (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
-    ):
-        for agent in ["none", method]:
-            run = os.path.join(root, seed_dir, agent)
-            if not os.path.exists(os.path.join(run, "record.json")):
-                continue
-            with open(os.path.join(run, "record.json")) as f:
-                inactive = json.load(f)["eval"]["inactive"]["return_mean"]
-            rows = metrics(run)
-            cells = [seed_dir[5:], agent, f"{inactive:.1f}", rows_per_rollout(rows)]
-            for key, _ in groups:
-                for stat in ["cos", "ratio", "projection"]:
-                    cells.append(quarters(rows, f"oracle/{key}_{stat}"))
-            for stat in ["ratio", "uniformity"]:
-                cells.append(quarters(rows, f"oracle/clean_drift_{stat}"))
-            print("| " + " | ".join(cells) + " |")
+    for seed, agent, run in agent_runs(root, method):
+        with open(os.path.join(run, "record.json")) as f:
+            inactive = json.load(f)["eval"]["inactive"]["return_mean"]
+        rows = metrics(run)
+        cells = [seed, agent, f"{inactive:.1f}", rows_per_rollout(rows)]
+        for key, _ in groups:
+            for stat in ["cos", "ratio", "projection"]:
+                cells.append(quarters(rows, f"oracle/{key}_{stat}"))
+        for stat in ["ratio", "uniformity"]:
+            cells.append(quarters(rows, f"oracle/clean_drift_{stat}"))
+        print("| " + " | ".join(cells) + " |")
     print()
     print("Each cell: the means over the 1st / 2nd / 3rd / 4th quarter of the updates.")
 
