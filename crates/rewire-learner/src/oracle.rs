@@ -14,6 +14,7 @@ use rewire_nn::grad::grad_norm;
 use rewire_nn::{GaussianPolicy, Mlp};
 
 use crate::config::ConfigError;
+use crate::rollout::normalize_advantages;
 
 /// Observation entries `(index, value)`: a row carries the pattern when every entry holds its
 /// value in the raw (unnormalised) observation.
@@ -123,7 +124,9 @@ pub fn rollout_split(
     if count == 0 || count == rows {
         return Ok(metrics);
     }
-    let adv = normalised(rollout.advantages);
+    // Over the whole rollout: what each minibatch's normalisation does on average.
+    let mut adv = rollout.advantages.to_vec();
+    normalize_advantages(&mut adv);
     let device = rollout.obs.device();
     let adv = Tensor::from_slice(&adv, rows, device)?;
     let ret = Tensor::from_slice(rollout.returns, rows, device)?;
@@ -242,16 +245,6 @@ fn descent_drift(
     }
     // Descent moves along −g: (μ(θ − hg) − μ(θ + hg)) / 2h.
     ((down - up)? / (2.0 * h))?.flatten_all()?.to_vec1::<f32>()
-}
-
-/// Advantages normalised over the whole rollout: what each minibatch's normalisation does on
-/// average.
-fn normalised(advantages: &[f32]) -> Vec<f32> {
-    let n = advantages.len() as f32;
-    let mean = advantages.iter().sum::<f32>() / n;
-    let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1.0).max(1.0);
-    let std = var.sqrt() + 1e-8;
-    advantages.iter().map(|a| (a - mean) / std).collect()
 }
 
 #[cfg(test)]

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{check, ConfigError, Observer, UpdateMetrics, Validate};
 use crate::env::{process_cpu_seconds, EpisodeTracker, ThreadedEnv, VecEnv};
 use crate::oracle::{rollout_split, PatternOracle, Rollout};
-use crate::rollout::{gae, RewardScaler};
+use crate::rollout::{gae, normalize_advantages, RewardScaler};
 use crate::{space_desc, LearnerError, Trained};
 
 /// PPO hyperparameters. Defaults: CleanRL / SB3 MuJoCo settings (lr 3e-4 annealed, 2048
@@ -501,15 +501,8 @@ pub fn train(
                     mb_ret.push(returns[k]);
                     mb_val.push(b_values[k]);
                 }
-                if cfg.norm_adv && mb_adv.len() > 1 {
-                    // Per-minibatch advantage normalisation (unbiased std, as torch's .std()).
-                    let m = mb_adv.iter().sum::<f32>() / mb_adv.len() as f32;
-                    let var = mb_adv.iter().map(|a| (a - m) * (a - m)).sum::<f32>()
-                        / (mb_adv.len() - 1) as f32;
-                    let s = var.sqrt() + 1e-8;
-                    for a in &mut mb_adv {
-                        *a = (*a - m) / s;
-                    }
+                if cfg.norm_adv {
+                    normalize_advantages(&mut mb_adv);
                 }
                 let b = chunk.len();
                 let obs_t = Tensor::from_slice(&mb_obs, (b, obs_dim), &device)?;

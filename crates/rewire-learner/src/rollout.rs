@@ -4,6 +4,25 @@
 use rewire_nn::normalizer::RunningMeanStd;
 use serde::{Deserialize, Serialize};
 
+/// Normalises advantages in place to zero mean and unit (unbiased, as torch's `.std()`) standard
+/// deviation; a single advantage is left as it is.
+pub fn normalize_advantages(advantages: &mut [f32]) {
+    let n = advantages.len();
+    if n < 2 {
+        return;
+    }
+    let mean = advantages.iter().sum::<f32>() / n as f32;
+    let var = advantages
+        .iter()
+        .map(|a| (a - mean) * (a - mean))
+        .sum::<f32>()
+        / (n - 1) as f32;
+    let std = var.sqrt() + 1e-8;
+    for a in advantages {
+        *a = (*a - mean) / std;
+    }
+}
+
 /// Generalised advantage estimation (Schulman et al. 2016) over a `[T][n_envs]` rollout, laid
 /// out row-major (`t * n_envs + env`).
 ///
@@ -133,6 +152,18 @@ mod tests {
         for (x, y) in a.iter().zip(b) {
             assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
         }
+    }
+
+    #[test]
+    fn advantages_normalise_to_zero_mean_and_unbiased_unit_std() {
+        // Mean 2.5, unbiased variance 5/3.
+        let mut adv = [1.0, 2.0, 3.0, 4.0];
+        normalize_advantages(&mut adv);
+        let s = (5.0f32 / 3.0).sqrt();
+        close(&adv, &[-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s]);
+        let mut one = [7.0];
+        normalize_advantages(&mut one);
+        assert_eq!(one, [7.0]);
     }
 
     #[test]
