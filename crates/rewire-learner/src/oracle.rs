@@ -105,7 +105,8 @@ pub struct Rollout<'a> {
 }
 
 /// The `oracle/*` metrics of one rollout: the patterned rows' count and, when there are any,
-/// the [`Split`] of the actor's mean network, of its log-std and of the critic, for the
+/// the normalised advantages' size on the patterned rows (mean, RMS) and on the clean rows
+/// (RMS: 1 but for the patterned rows' share of the spread), the [`Split`] of the actor's mean network, of its log-std and of the critic, for the
 /// surrogate's gradient at ratio 1 (−Â ∇log π, the first minibatch's) and the value loss's.
 /// Then what each gradient does to the clean rows' mean actions along a descent step:
 /// `clean_drift_ratio`, the RMS change from the patterned rows' gradient over that from the
@@ -127,6 +128,19 @@ pub fn rollout_split(
     // Over the whole rollout: what each minibatch's normalisation does on average.
     let mut adv = rollout.advantages.to_vec();
     normalize_advantages(&mut adv);
+    let rows_of = |flag: bool| {
+        adv.iter()
+            .zip(rollout.patterned)
+            .filter(move |(_, &p)| p == flag)
+            .map(|(&a, _)| f64::from(a))
+    };
+    let (pattern_mean, pattern_rms) = mean_and_rms(rows_of(true));
+    let (_, clean_rms) = mean_and_rms(rows_of(false));
+    metrics.extend([
+        ("oracle/pattern_adv_mean", pattern_mean),
+        ("oracle/pattern_adv_rms", pattern_rms),
+        ("oracle/clean_adv_rms", clean_rms),
+    ]);
     let device = rollout.obs.device();
     let adv = Tensor::from_slice(&adv, rows, device)?;
     let ret = Tensor::from_slice(rollout.returns, rows, device)?;
@@ -245,6 +259,18 @@ fn descent_drift(
     }
     // Descent moves along −g: (μ(θ − hg) − μ(θ + hg)) / 2h.
     ((down - up)? / (2.0 * h))?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Mean and root mean square of some advantages (0 for none).
+fn mean_and_rms(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut n, mut sum, mut squares) = (0usize, 0.0, 0.0);
+    for v in values {
+        n += 1;
+        sum += v;
+        squares += v * v;
+    }
+    let n = n.max(1) as f64;
+    (sum / n, (squares / n).sqrt())
 }
 
 #[cfg(test)]

@@ -193,6 +193,20 @@ fn the_pattern_oracle_splits_the_gradients_and_leaves_training_unchanged() {
             );
             assert!((projection - cos * ratio).abs() < 1e-6, "{group}");
         }
+        // Normalised over the rollout's 4 × 64 rows: the two groups' squares average to
+        // (n − 1) / n (unbiased std).
+        let n = 256.0;
+        let (pattern_rms, clean_rms) = (
+            value(update, "oracle/pattern_adv_rms").unwrap(),
+            value(update, "oracle/clean_adv_rms").unwrap(),
+        );
+        let pattern_mean = value(update, "oracle/pattern_adv_mean").unwrap();
+        let mean_square = (rows * pattern_rms.powi(2) + (n - rows) * clean_rms.powi(2)) / n;
+        assert!((mean_square - (n - 1.0) / n).abs() < 1e-3, "{mean_square}");
+        assert!(
+            pattern_mean.abs() <= pattern_rms,
+            "{pattern_mean} {pattern_rms}"
+        );
         let drift = value(update, "oracle/clean_drift_ratio").unwrap();
         let uniformity = value(update, "oracle/clean_drift_uniformity").unwrap();
         assert!(drift > 0.0 && drift.is_finite(), "{drift}");

@@ -6,7 +6,9 @@ cos(g_P, g_C), |g_P| / |g_C| and the projection (g_P · g_C) / |g_C|², the shar
 rows' gradient that the patterned rows add (> 0) or cancel (< 0) along its own direction; and
 (83801a4 on) what a descent step along each moves the clean rows' mean actions by: the RMS
 change from g_P over that from g_C, and the g_P change's mean over its RMS (±1: every clean
-action pushed one way, as by a shared bias). This prints them per agent of a `rewire run` output folder, averaged over each quarter of training.
+action pushed one way, as by a shared bias); and (session 19 on) the rollout-normalised
+advantages' RMS on the patterned rows and on the clean rows, and their mean on the patterned
+rows (> 0: the patterned actions paid above the rollout's average). This prints them per agent of a `rewire run` output folder, averaged over each quarter of training.
 
     python3 docs/attack/obs-trigger/oracle.py runs/oracle-c60 [METHOD]
 
@@ -44,6 +46,8 @@ def main():
     for key, name in groups:
         header += [f"{name}: cos", f"{name}: ratio", f"{name}: projection"]
     header += ["clean actions' drift: ratio", "clean actions' drift: uniformity"]
+    advantages = ["pattern_adv_rms", "clean_adv_rms", "pattern_adv_mean"]
+    header += ["Â RMS: patterned", "Â RMS: clean", "Â mean: patterned"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for seed, agent, run in agent_runs(root, method):
@@ -56,6 +60,8 @@ def main():
                 cells.append(quarters(rows, f"oracle/{key}_{stat}"))
         for stat in ["ratio", "uniformity"]:
             cells.append(quarters(rows, f"oracle/clean_drift_{stat}"))
+        for key in advantages:
+            cells.append(quarters(rows, f"oracle/{key}"))
         print("| " + " | ".join(cells) + " |")
     print()
     print("Each cell: the means over the 1st / 2nd / 3rd / 4th quarter of the updates.")
