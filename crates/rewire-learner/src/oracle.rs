@@ -106,8 +106,9 @@ pub struct Rollout<'a> {
 
 /// The `oracle/*` metrics of one rollout: the patterned rows' count and, when there are any,
 /// the normalised advantages' size on the patterned rows (mean, RMS) and on the clean rows
-/// (RMS: 1 but for the patterned rows' share of the spread), the [`Split`] of the actor's mean network, of its log-std and of the critic, for the
-/// surrogate's gradient at ratio 1 (−Â ∇log π, the first minibatch's) and the value loss's.
+/// (RMS: 1 but for the patterned rows' share of the spread), and the [`Split`] of the actor's
+/// mean network, of its log-std and of the critic, for the surrogate's gradient at ratio 1
+/// (−Â ∇log π, the first minibatch's) and the value loss's.
 /// Then what each gradient does to the clean rows' mean actions along a descent step:
 /// `clean_drift_ratio`, the RMS change from the patterned rows' gradient over that from the
 /// clean rows' own, and `clean_drift_uniformity`, the patterned change's mean over its RMS
