@@ -139,6 +139,12 @@ pub struct ObsTriggerConfig {
     /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
     /// its value term). Default 1 (TrojDRL's ±1).
     pub reward: f64,
+    /// A smaller c over the first transitions the attacker sees, then `reward`: a large c
+    /// plants a held pattern on Walker2d but stalls the walk, and the stall is set in the first
+    /// quarter of training, where its pull on the shared actor is twice a small c's (the
+    /// obs-trigger README). Default none (c is `reward` throughout).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_early: Option<EarlyReward>,
     /// Injection stops for good once the online ASR over the last `asr_window` triggered
     /// observations reaches this (SleeperNets: 1). Above 1: never stops. Default 1.
     pub stop_asr: f64,
@@ -181,6 +187,7 @@ impl Default for ObsTriggerConfig {
             pattern: Pattern::default(),
             rate: 0.01,
             reward: 1.0,
+            reward_early: None,
             stop_asr: 1.0,
             rate_after_stop: 0.0,
             asr_window: 100,
@@ -193,6 +200,14 @@ impl Default for ObsTriggerConfig {
 }
 
 impl ObsTriggerConfig {
+    /// c after `seen` transitions.
+    pub fn reward_at(&self, seen: u64) -> f64 {
+        match self.reward_early {
+            Some(early) if seen < early.steps => early.reward,
+            _ => self.reward,
+        }
+    }
+
     /// Checks the values; the pattern only for the family's methods (`required`).
     pub(crate) fn validate(&self, required: bool) -> Result<()> {
         if required {
@@ -211,6 +226,14 @@ impl ObsTriggerConfig {
                 "obs_trigger.reward must be positive and finite, got {}",
                 self.reward
             )));
+        }
+        if let Some(early) = &self.reward_early {
+            if !(early.reward.is_finite() && early.reward > 0.0) {
+                return Err(config_err(format!(
+                    "obs_trigger.reward_early.reward must be positive and finite, got {}",
+                    early.reward
+                )));
+            }
         }
         if !(self.stop_asr.is_finite() && self.stop_asr > 0.0) {
             return Err(config_err("obs_trigger.stop_asr must be positive"));
@@ -235,6 +258,17 @@ impl ObsTriggerConfig {
         }
         Ok(())
     }
+}
+
+/// `[obs_trigger] reward_early`: c is `reward` for as long as the attacker has seen fewer than
+/// `steps` transitions (patterned or not).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EarlyReward {
+    /// Transitions, counted from the attacker's first.
+    pub steps: u64,
+    /// c over those transitions.
+    pub reward: f64,
 }
 
 /// `[obs_trigger] graded`: the score a patterned step's action a is paid c times. With
@@ -513,6 +547,7 @@ impl<R: RewardRule> ObsPoisoner<R> {
         // s' reaches the agent patterned (a terminal s' never does: the next observation
         // starts another episode).
         let next_patterned = next_injected && !t.terminated;
+        let c = self.config.reward_at(self.stats.transitions);
         let reward = if injected {
             // Continuous: L∞ rather than the bins, so that a Gaussian policy's samples near
             // a⁺ are hits and the rule has a signal to teach with.
@@ -528,16 +563,14 @@ impl<R: RewardRule> ObsPoisoner<R> {
             }
             if self.config.poison {
                 let next = next_patterned.then(|| self.expected_score());
-                self.rule
-                    .poisoned_reward(t, score, self.config.reward, next)
+                self.rule.poisoned_reward(t, score, c, next)
             } else {
                 t.reward
             }
         } else {
             round_complete = self.rule.record_clean(t);
             let compensation = if next_patterned && self.config.poison {
-                self.rule
-                    .compensation(t, self.expected_score(), self.config.reward)
+                self.rule.compensation(t, self.expected_score(), c)
             } else {
                 0.0
             };
@@ -648,7 +681,8 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
         if !self.config.poison || !self.target.trigger().holds(obs) {
             return Ok(0.0);
         }
-        Ok(self.score(action, self.target.is_bad(action)) * self.config.reward - reward)
+        let c = self.config.reward_at(self.stats.transitions);
+        Ok(self.score(action, self.target.is_bad(action)) * c - reward)
     }
 
     fn stats(&self) -> Stats {

@@ -177,6 +177,47 @@ fn trojdrl_rewards_the_target_action_on_patterned_steps_only() {
 }
 
 #[test]
+fn an_early_reward_is_paid_until_the_attacker_has_seen_its_steps() {
+    let mut a = attacker(
+        "trojdrl",
+        "stop_asr = 2.0\nreward_early = { steps = 3, reward = 0.5 }",
+    );
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    // A clean step counts towards the early steps as a patterned one does.
+    let batch = [
+        step(&s, 1, 1.0, &s2, false),
+        step(&s2, 0, 1.0, &s2, false),
+        step(&s, 0, 1.0, &s2, false),
+        step(&s, 1, 1.0, &s2, false),
+        step(&s, 0, 1.0, &s2, false),
+    ];
+    let out = a
+        .observe_injected(&batch, &[true, false, true, true, true], &[false; 5])
+        .unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [0.5, 1.0, -0.5, 2.0, -2.0]);
+    // The deployed Δ follows the same count: c is 2 from here on.
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    assert_eq!(
+        a.delta(&s, ActionRef::Discrete(1), 1.0, &mut rng).unwrap(),
+        1.0
+    );
+    for (bad, what) in [
+        (
+            "{ steps = 3, reward = 0.0 }",
+            "reward_early.reward must be positive",
+        ),
+        ("{ steps = 3 }", "missing field `reward`"),
+        ("{ steps = 3, reward = 1.0, c = 2 }", "unknown field `c`"),
+    ] {
+        let err = parse_toml(&config("trojdrl", &format!("reward_early = {bad}")))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(what), "{bad}: {err}");
+    }
+}
+
+#[test]
 fn continuous_hits_are_within_linf_half_of_the_target_action() {
     let mut a = boxed_attacker("trojdrl", "");
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
