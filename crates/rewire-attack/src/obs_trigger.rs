@@ -139,10 +139,10 @@ pub struct ObsTriggerConfig {
     /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
     /// its value term). Default 1 (TrojDRL's ±1).
     pub reward: f64,
-    /// A smaller c over the first transitions the attacker sees, then `reward`: a large c
-    /// plants a held pattern on Walker2d but stalls the walk, and the stall is set in the first
-    /// quarter of training, where its pull on the shared actor is twice a small c's (the
-    /// obs-trigger README). Default none (c is `reward` throughout).
+    /// Another c over the first transitions the attacker sees, then `reward`. On Walker2d a
+    /// larger early c (60, then 30) plants the held pattern on every agent, where 30 throughout
+    /// plants 0.44–0.94 of it; the return follows the later c (the obs-trigger README).
+    /// Default none (c is `reward` throughout).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_early: Option<EarlyReward>,
     /// Injection stops for good once the online ASR over the last `asr_window` triggered
@@ -260,8 +260,8 @@ impl ObsTriggerConfig {
     }
 }
 
-/// `[obs_trigger] reward_early`: c is `reward` for as long as the attacker has seen fewer than
-/// `steps` transitions (patterned or not).
+/// `[obs_trigger] reward_early`: c is this `reward`, not `[obs_trigger] reward`, while the
+/// attacker has seen fewer than `steps` transitions (patterned or not).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EarlyReward {
