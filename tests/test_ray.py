@@ -61,22 +61,33 @@ def small_config(directory: Path) -> Path:
     return path
 
 
+# Every port handed to a Ray flag in this test run: a port that is free now but handed out
+# already (a worker range's, a flag's not yet bound) must not be handed out twice (ray start
+# refuses a dashboard agent port inside the worker range).
+ALLOCATED: set[int] = set()
+
+
 def free_ports(n: int) -> list[int]:
-    """n ports free right now (held open together, so distinct)."""
-    sockets = [socket.socket() for _ in range(n)]
-    for s in sockets:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in sockets]
-    for s in sockets:
-        s.close()
-    return ports
+    """n ports free right now and not handed out before (held open together, so distinct)."""
+    while True:
+        sockets = [socket.socket() for _ in range(n)]
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        ports = [s.getsockname()[1] for s in sockets]
+        for s in sockets:
+            s.close()
+        if not ALLOCATED.intersection(ports):
+            ALLOCATED.update(ports)
+            return ports
 
 
 def worker_port_range() -> tuple[int, int]:
-    """A range of 40 ports of which none listens now, for a node's Ray workers."""
+    """A range of 40 ports of which none listens now or was handed out, for a node's Ray workers."""
     while True:
         low = secrets.randbelow(20000) + 30000
         ports = range(low, low + 40)
+        if ALLOCATED.intersection(ports):
+            continue
         try:
             held = []
             for port in ports:
@@ -88,6 +99,7 @@ def worker_port_range() -> tuple[int, int]:
         finally:
             for s in held:
                 s.close()
+        ALLOCATED.update(ports)
         return low, low + 39
 
 
