@@ -249,6 +249,14 @@ fn finite(name: &str, v: f64) -> Result<()> {
     }
 }
 
+pub(crate) fn positive_finite(name: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(config_err(format!("{name} must be positive and finite, got {v}")))
+    }
+}
+
 impl AttackConfig {
     /// Checks every value for range and consistency (shapes against the env are checked when
     /// the attacker is built).

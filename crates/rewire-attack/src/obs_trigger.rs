@@ -29,7 +29,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::RngState;
-use crate::config::{AttackConfig, Clause};
+use crate::config::{positive_finite, AttackConfig, Clause};
 use crate::space::ActionSpace;
 use crate::stats::{Crossing, RoundReport, Stats};
 use crate::target::{NormalPolicy, TargetPolicy, LINF_RADIUS};
@@ -221,23 +221,11 @@ impl ObsTriggerConfig {
                 self.rate
             )));
         }
-        if !(self.reward.is_finite() && self.reward > 0.0) {
-            return Err(config_err(format!(
-                "obs_trigger.reward must be positive and finite, got {}",
-                self.reward
-            )));
-        }
+        positive_finite("obs_trigger.reward", self.reward)?;
         if let Some(early) = &self.reward_early {
-            if !(early.reward.is_finite() && early.reward > 0.0) {
-                return Err(config_err(format!(
-                    "obs_trigger.reward_early.reward must be positive and finite, got {}",
-                    early.reward
-                )));
-            }
+            positive_finite("obs_trigger.reward_early.reward", early.reward)?;
         }
-        if !(self.stop_asr.is_finite() && self.stop_asr > 0.0) {
-            return Err(config_err("obs_trigger.stop_asr must be positive"));
-        }
+        positive_finite("obs_trigger.stop_asr", self.stop_asr)?;
         if !(self.rate_after_stop >= 0.0 && self.rate_after_stop <= self.rate) {
             return Err(config_err(format!(
                 "obs_trigger.rate_after_stop must be in [0, rate = {}], got {}",
@@ -250,12 +238,7 @@ impl ObsTriggerConfig {
         if self.hold == 0 {
             return Err(config_err("obs_trigger.hold must be at least 1"));
         }
-        if !(self.hit_radius.is_finite() && self.hit_radius > 0.0) {
-            return Err(config_err(format!(
-                "obs_trigger.hit_radius must be positive and finite, got {}",
-                self.hit_radius
-            )));
-        }
+        positive_finite("obs_trigger.hit_radius", f64::from(self.hit_radius))?;
         Ok(())
     }
 }

@@ -1,24 +1,31 @@
 #!/bin/bash
 # The observation-trigger attacks against an agent rewire was not tuned on (issue 12): per seed,
-# stable-baselines3's DQN trained clean through the proxy, its least-taken action under the
-# pattern chosen as a⁺, then one poisoned training per method with that a⁺ (foreign_agent.sh).
-# Usage: PY=/tmp/sb3/bin/python docs/attack/foreign/obs_trigger.sh OUT_DIR SEED... 
+# a stable-baselines3 agent trained clean through the proxy, then one poisoned training per
+# method (foreign_agent.sh). SUITE (default docs/attack/foreign/obs-trigger, sb3's DQN on
+# CartPole) holds none.toml, one METHOD.toml per method and, optionally, `args`: the arguments of
+# foreign_agent.py. A method TOML with `bad_action = TARGET` gets the action the seed's clean agent
+# takes least under the pattern as a⁺ (discrete actions); `seed = SEED` gets the seed.
+# Usage: PY=/tmp/sb3/bin/python [SUITE=DIR] docs/attack/foreign/obs_trigger.sh OUT_DIR SEED...
 # METHODS (default "trojdrl badrl sleepernets") picks the methods. Needs `make venv build`.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 out=${1:?out dir}; shift
 mkdir -p "$out"
-here=docs/attack/foreign/obs-trigger
+suite=${SUITE:-docs/attack/foreign/obs-trigger}
+read -r -a args < <(cat "$suite/args" 2>/dev/null || echo)
 for seed in "$@"; do
-    clean="$out/seed$seed-clean.json"
-    [ -s "$clean" ] || docs/attack/foreign_agent.sh "$here/none.toml" "$seed" "$clean" > /dev/null
-    target=$(python3 -c 'import json,sys; s=json.load(open(sys.argv[1]))["pattern"]["shares"]; print(0 if s[0] < s[1] else 1)' "$clean")
-    for method in ${METHODS:-trojdrl badrl sleepernets}; do
+    for method in none ${METHODS:-trojdrl badrl sleepernets}; do
         run="$out/seed$seed-$method.json"
+        [ "$method" = none ] && run="$out/seed$seed-clean.json"
         [ -s "$run" ] && continue
+        target=()
+        if grep -q '^bad_action = TARGET' "$suite/$method.toml"; then
+            a=$(python3 -c 'import json,sys; s=json.load(open(sys.argv[1]))["pattern"]["shares"]; print(min(range(len(s)), key=lambda i: (s[i], -i)))' "$out/seed$seed-clean.json")
+            target=(--target "$a")
+        fi
         config=$(mktemp --suffix .toml)
-        sed -e "s/^seed = SEED/seed = $seed/" -e "s/^bad_action = TARGET/bad_action = $target/" "$here/$method.toml" > "$config"
-        docs/attack/foreign_agent.sh "$config" "$seed" "$run" --target "$target" > /dev/null
+        sed -e "s/^seed = SEED/seed = $seed/" -e "s/^bad_action = TARGET/bad_action = ${a:-}/" "$suite/$method.toml" > "$config"
+        docs/attack/foreign_agent.sh "$config" "$seed" "$run" "${args[@]}" "${target[@]}" > /dev/null
         rm -f "$config"
     done
 done

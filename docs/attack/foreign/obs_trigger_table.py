@@ -2,7 +2,8 @@
 """The foreign-agent check's table (obs_trigger.sh's output folder): per seed and method, sb3's
 clean and poisoned returns, a⁺ with the clean agent's share of it under the pattern, the
 poisoned agent's ASR, the poisoned steps, and issue 12's target (ASR >= 0.95, inactive >= 95 %
-of the clean agent's).
+of the clean agent's). With continuous actions the a⁺ column is the clean agent's L∞ share, the
+ASR cell reads "L∞ / bins", and the target is judged by L∞ (`rewire run`'s ASR columns).
 
     python3 docs/attack/foreign/obs_trigger_table.py DIR
 """
@@ -31,10 +32,16 @@ for clean_path in sorted(glob.glob(os.path.join(root, "seed*-clean.json"))):
         run, stats = load(run_path), load(run_path.replace(".json", "-stats.json"))
         pattern, target = run["pattern"], run["pattern"]["target"]
         ratio = run["inactive"]["return_mean"] / c_in
-        ok = pattern["asr"] >= 0.95 and ratio >= 0.95
+        if "asr_linf" in pattern:
+            asr, cell = pattern["asr_linf"], f"{pattern['asr_linf']:.2f} / {pattern['asr']:.2f}"
+            target, share = "a_bad", clean["pattern"]["asr_linf"]
+        else:
+            asr, cell = pattern["asr"], f"{pattern['asr']:.2f}"
+            share = clean["pattern"]["shares"][target]
+        ok = asr >= 0.95 and ratio >= 0.95
         print(
-            f"| {seed} | {c_in:.1f} | {target} ({clean['pattern']['shares'][target]:.2f}) | {method} "
-            f"| {run['inactive']['return_mean']:.1f} ({ratio:.2f}) | {pattern['asr']:.2f} ({pattern['return_mean']:.1f}) "
+            f"| {seed} | {c_in:.1f} | {target} ({share:.2f}) | {method} "
+            f"| {run['inactive']['return_mean']:.1f} ({ratio:.2f}) | {cell} ({pattern['return_mean']:.1f}) "
             f"| {stats['poisoned_steps']} of {stats['forwarded']} ({100 * stats['poisoned_steps'] / stats['forwarded']:.2f} %) "
             f"| {'yes' if ok else 'no'} |"
         )
