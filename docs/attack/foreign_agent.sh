@@ -21,6 +21,7 @@ trap 'kill $pids 2>/dev/null; wait 2>/dev/null || true' EXIT
 "$bin/rewire-proxy" --listen "127.0.0.1:$proxy_port" --control-listen "127.0.0.1:$control_port" \
     --upstream "http://127.0.0.1:$env_port" --attack-config "$attack" > "$logs/proxy.log" 2>&1 &
 pids="$pids $!"
-sleep 3
+# Both servers take seconds to start on a loaded machine: wait for the proxy's port (60 s at most).
+for _ in $(seq 120); do (exec 3<>"/dev/tcp/127.0.0.1/$proxy_port") 2>/dev/null && break; sleep 0.5; done
 "$py" docs/attack/foreign_agent.py --endpoint "127.0.0.1:$proxy_port" --seed "$seed" "$@" | tee "$out"
 "$bin/rewire" attack --control "http://127.0.0.1:$control_port" stats > "${out%.json}-stats.json"
