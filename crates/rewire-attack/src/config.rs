@@ -253,7 +253,9 @@ pub(crate) fn positive_finite(name: &str, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(config_err(format!("{name} must be positive and finite, got {v}")))
+        Err(config_err(format!(
+            "{name} must be positive and finite, got {v}"
+        )))
     }
 }
 
