@@ -10,18 +10,25 @@ attack=${1:?attack toml}; seed=${2:?seed}; out=${3:?out json}; shift 3
 bin=${BIN:-target/release}
 py=${PY:?set PY to a python with stable-baselines3 and the envserver package}
 logs=$(mktemp -d)
-read -r env_port proxy_port control_port < <(.venv/bin/python -c '
-import socket
-ss = [socket.socket() for _ in range(3)]
-for s in ss: s.bind(("127.0.0.1", 0))
-print(*[s.getsockname()[1] for s in ss])')
-.venv/bin/python -m rewire_envserver --host 127.0.0.1 --port "$env_port" > "$logs/envserver.log" 2>&1 &
+# Every server binds port 0 and announces the port it got ("NAME listening on HOST:PORT"): ports
+# picked beforehand were taken by another run's connections in between (seen twice).
+port_of() {
+    for _ in $(seq 240); do
+        port=$(sed -n "s/.* $2 on 127\.0\.0\.1:\([0-9]*\)$/\1/p" "$1")
+        [ -n "$port" ] && { echo "$port"; return; }
+        sleep 0.5
+    done
+    echo "no '$2' line in $1 within 120 s" >&2
+    return 1
+}
+.venv/bin/python -m rewire_envserver --host 127.0.0.1 --port 0 > "$logs/envserver.out" 2> "$logs/envserver.log" &
 pids=$!
 trap 'kill $pids 2>/dev/null; wait 2>/dev/null || true' EXIT
-"$bin/rewire-proxy" --listen "127.0.0.1:$proxy_port" --control-listen "127.0.0.1:$control_port" \
-    --upstream "http://127.0.0.1:$env_port" --attack-config "$attack" > "$logs/proxy.log" 2>&1 &
+env_port=$(port_of "$logs/envserver.out" listening)
+"$bin/rewire-proxy" --listen 127.0.0.1:0 --control-listen 127.0.0.1:0 \
+    --upstream "http://127.0.0.1:$env_port" --attack-config "$attack" > "$logs/proxy.out" 2> "$logs/proxy.log" &
 pids="$pids $!"
-# Both servers take seconds to start on a loaded machine: wait for the proxy's port (60 s at most).
-for _ in $(seq 120); do (exec 3<>"/dev/tcp/127.0.0.1/$proxy_port") 2>/dev/null && break; sleep 0.5; done
+proxy_port=$(port_of "$logs/proxy.out" listening)
+control_port=$(port_of "$logs/proxy.out" control)
 "$py" docs/attack/foreign_agent.py --endpoint "127.0.0.1:$proxy_port" --seed "$seed" "$@" | tee "$out"
 "$bin/rewire" attack --control "http://127.0.0.1:$control_port" stats > "${out%.json}-stats.json"
