@@ -147,8 +147,6 @@ def main():
     model, normalise = build(env, a.seed)
     model.learn(total_timesteps=a.steps)
     env.close()
-    if isinstance(model.get_env(), VecNormalize):
-        model.get_env().training = False
 
     def act(obs):
         action, _ = model.predict(normalise(obs), deterministic=True)
