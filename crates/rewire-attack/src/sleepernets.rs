@@ -24,6 +24,19 @@
 //!
 //! (ASR: the online P(a_t = a⁺); graded: the mean score in its place; h: `[obs_trigger]
 //! hold`, since what the agent learns s_t is worth is the whole run's scored steps.)
+//!
+//! So the agent learns a patterned observation is worth its scored steps, ±c, where the clean
+//! states around it are worth V ≫ c (≈ 70 on CartPole): a cliff in the value its network must
+//! draw between them. `keep_level` (not in SleeperNets) lifts every patterned observation by
+//! the clean states' mean value b = mean V̂, which no action can change:
+//!
+//! ```text
+//! r̃_t = c·score − α·γ·V̂(s_{t+1}) + α·b        (s_{t+1} clean)
+//! r̃_{t−1} = r_{t−1} + γ(α·(V̂(s_t) − b) − c(2·ASR − 1)·Σ_{k<h}γ^k)
+//! ```
+//!
+//! (inside a held run, whose s_{t+1} is worth b too, the lift is α·b·(1 − γ)). The action
+//! gap, 2c, and the cancelled future are SleeperNets'; the rewrite shrinks from ≈ γV̂ to ≈ c.
 
 use std::collections::HashMap;
 
@@ -51,6 +64,10 @@ pub struct SleeperNetsConfig {
     /// the agent's critic cannot see (its values c(2·ASR − 1)·Σ_{k<h−j}γ^k otherwise), and the
     /// step into the run is compensated for one scored step. Default false.
     pub cancel_each_step: bool,
+    /// Patterned observations keep the clean states' value level: their scored steps ride on
+    /// b = V̂'s mean over the last round's states instead of 0 (module doc). Default false
+    /// (SleeperNets).
+    pub keep_level: bool,
 }
 
 impl Default for SleeperNetsConfig {
@@ -59,6 +76,7 @@ impl Default for SleeperNetsConfig {
             alpha: 1.0,
             compensate: true,
             cancel_each_step: false,
+            keep_level: false,
         }
     }
 }
@@ -81,6 +99,7 @@ pub struct ValueCancelling {
     gamma: f64,
     compensate: bool,
     cancel_each_step: bool,
+    keep_level: bool,
     /// The scored steps the agent is taught a run's first observation is worth, discounted:
     /// Σ_{k<h} γ^k, or 1 when each step cancels the next.
     run_discount: f64,
@@ -92,6 +111,16 @@ impl ValueCancelling {
     pub fn value(&self, obs: &[f32]) -> f64 {
         self.value.value(obs)
     }
+
+    /// b, the value level patterned observations are taught to sit at (0 unless
+    /// `keep_level`).
+    fn level(&self) -> f64 {
+        if self.keep_level {
+            self.value.mean_value()
+        } else {
+            0.0
+        }
+    }
 }
 
 impl RewardRule for ValueCancelling {
@@ -99,12 +128,12 @@ impl RewardRule for ValueCancelling {
     /// the agent is taught at s′ is a scored step, and cancelling V̂ on each of the run's steps
     /// would take h − 1 clean continuations too many out of its return.
     fn poisoned_reward(&self, t: &TransitionRef<'_>, score: f64, c: f64, next: Option<f64>) -> f64 {
-        let continuation = match next {
-            None => self.value.next_value(t),
-            Some(expected_score) if self.cancel_each_step => c * expected_score,
-            Some(_) => 0.0,
+        let (continuation, lift) = match next {
+            None => (self.value.next_value(t), 1.0),
+            Some(expected_score) if self.cancel_each_step => (c * expected_score, 1.0 - self.gamma),
+            Some(_) => (0.0, 1.0 - self.gamma),
         };
-        score * c - self.alpha * self.gamma * continuation
+        score * c + self.alpha * (lift * self.level() - self.gamma * continuation)
     }
 
     /// Without it, the agent values the patterned s_t at its run's c(2·ASR − 1)·Σγ^k where
@@ -116,7 +145,7 @@ impl RewardRule for ValueCancelling {
             return 0.0;
         }
         let expected = c * expected_score * self.run_discount;
-        self.gamma * (self.alpha * self.value.value(t.next_obs) - expected)
+        self.gamma * (self.alpha * (self.value.value(t.next_obs) - self.level()) - expected)
     }
 
     fn record_clean(&mut self, t: &TransitionRef<'_>) -> bool {
@@ -161,6 +190,7 @@ impl SleeperNets {
             gamma,
             compensate: rule.compensate,
             cancel_each_step: rule.cancel_each_step,
+            keep_level: rule.keep_level,
             run_discount: if rule.cancel_each_step {
                 1.0
             } else {

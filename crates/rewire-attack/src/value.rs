@@ -106,6 +106,8 @@ impl ValueConfig {
 }
 
 const PREFIX: &str = "value";
+/// The snapshot tensor of [`ValueModel::mean_value`] (not a parameter: outside `PREFIX.`).
+const MEAN_VALUE: &str = "value_mean";
 
 /// [`ValueModel::fit`] stops when V̂'s remaining error is about this share of its size.
 const FIT_TOLERANCE: f64 = 0.01;
@@ -146,6 +148,10 @@ pub struct ValueModel {
     round: Round,
     rounds: u64,
     dropped: u64,
+    /// The mean V̂(s') over the last round's bootstrapping transitions (from the copy its
+    /// targets were taken from), or over the states of the last fit: the clean states' value
+    /// level.
+    mean_value: f64,
     /// Shuffles [`ValueModel::fit`]'s minibatches (not in snapshots: the fit runs before any).
     rng: ChaCha8Rng,
 }
@@ -190,6 +196,7 @@ impl ValueModel {
             round: Round::default(),
             rounds: 0,
             dropped: 0,
+            mean_value: 0.0,
             rng,
         })
     }
@@ -206,6 +213,11 @@ impl ValueModel {
         } else {
             self.value(t.next_obs)
         }
+    }
+
+    /// The clean states' value level: the mean V̂ over the last round's (or fit's) states.
+    pub fn mean_value(&self) -> f64 {
+        self.mean_value
     }
 
     /// Rounds fitted so far.
@@ -246,6 +258,13 @@ impl ValueModel {
         let targets: Vec<f32> = (0..n)
             .map(|i| round.reward[i] + self.gamma as f32 * round.bootstrap[i] * next_values[i])
             .collect();
+        let bootstrapping = round.bootstrap.iter().filter(|&&b| b > 0.0).count();
+        if bootstrapping > 0 {
+            let sum: f64 = (0..n)
+                .map(|i| f64::from(round.bootstrap[i] * next_values[i]))
+                .sum();
+            self.mean_value = sum / bootstrapping as f64;
+        }
         let obs = Tensor::from_vec(round.obs, (n, self.obs_dim), &dev)?;
         let targets = Tensor::from_vec(targets, n, &dev)?;
         let mut first_loss = None;
@@ -343,6 +362,7 @@ impl ValueModel {
             report.settled = mean(&moved) <= FIT_TOLERANCE * mean(&size).max(1e-6);
             last = now;
         }
+        self.mean_value = mean(&last);
         self.rounds += report.sweeps as u64;
         Ok(report)
     }
@@ -365,14 +385,27 @@ impl ValueModel {
         self.dropped
     }
 
-    /// V̂'s parameters as snapshot tensors.
+    /// V̂'s parameters and value level as snapshot tensors.
     pub fn save(&self) -> Result<Vec<(String, Tensor)>> {
-        crate::snapshot::var_tensors(&self.vars)
+        let mut tensors = crate::snapshot::var_tensors(&self.vars)?;
+        let level = Tensor::from_vec(vec![self.mean_value], 1, &Device::Cpu)?;
+        tensors.push((MEAN_VALUE.into(), level));
+        Ok(tensors)
     }
 
     /// Restores what [`ValueModel::save`] wrote, at round `round`; empties the round.
     pub fn load(&mut self, tensors: &HashMap<String, Tensor>, round: u64) -> Result<()> {
         crate::snapshot::set_vars(&self.vars, tensors)?;
+        let level = tensors
+            .get(MEAN_VALUE)
+            .ok_or_else(|| crate::Error::Snapshot(format!("tensor {MEAN_VALUE} missing")))?;
+        let [level] = level.to_vec1::<f64>()?[..] else {
+            return Err(crate::Error::Snapshot(format!(
+                "{MEAN_VALUE} has {} entries, not 1",
+                level.elem_count()
+            )));
+        };
+        self.mean_value = level;
         self.plain = self.net.snapshot()?;
         self.round = Round::default();
         self.rounds = round;

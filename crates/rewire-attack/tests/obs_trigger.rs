@@ -424,19 +424,19 @@ fn after_the_stop_injection_goes_on_at_the_floor_rate() {
     assert_eq!(r[0].reward, -2.0);
 }
 
-#[test]
-fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
-    let mut a = attacker(
-        "sleepernets",
-        "[value]\nlr = 0.01\nepochs = 20\nhidden = [16]",
-    );
-    assert_eq!(a.method(), Method::SleeperNets);
-    let s = [0.3f32, 0.1, -0.2, 0.4];
-    // One state that loops with reward 1: V = 1 / (1 − γ) = 2.
+/// The state SleeperNets' tests loop on.
+const LOOP: [f32; 4] = [0.3, 0.1, -0.2, 0.4];
+/// V̂ of SleeperNets' tests.
+const VALUE: &str = "[value]\nlr = 0.01\nepochs = 20\nhidden = [16]";
+
+/// A SleeperNets attacker whose V̂ has had 60 rounds of `LOOP` looping with reward 1: V = 1 /
+/// (1 − γ) = 2 there.
+fn fitted_sleepernets(extra: &str) -> Box<dyn Attacker> {
+    let mut a = attacker("sleepernets", &format!("{extra}\n{VALUE}"));
     for _ in 0..60 {
         for _ in 0..64 {
             let p = a
-                .observe_injected(&[step(&s, 0, 1.0, &s, false)], &[false], &[false; 1])
+                .observe_injected(&[step(&LOOP, 0, 1.0, &LOOP, false)], &[false], &[false; 1])
                 .unwrap();
             if p[0].round_complete {
                 a.update().unwrap();
@@ -444,6 +444,14 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
         }
     }
     assert_eq!(a.stats().round, 60);
+    a
+}
+
+#[test]
+fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
+    let mut a = fitted_sleepernets("");
+    assert_eq!(a.method(), Method::SleeperNets);
+    let s = LOOP;
     let hit = a
         .observe_injected(&[step(&s, 1, 1.0, &s, false)], &[true], &[false; 1])
         .unwrap()[0];
@@ -491,10 +499,7 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
 
     // A snapshot restores V̂, the injection stream and the statistics.
     let bytes = a.snapshot().unwrap();
-    let mut b = attacker(
-        "sleepernets",
-        "[value]\nlr = 0.01\nepochs = 20\nhidden = [16]",
-    );
+    let mut b = attacker("sleepernets", VALUE);
     b.restore(&bytes).unwrap();
     assert_eq!(b.stats(), a.stats());
     let again = b
@@ -503,6 +508,42 @@ fn sleepernets_cancels_the_fitted_value_of_the_next_state() {
     assert_eq!(again.reward, hit.reward);
     assert_eq!(inject(b.as_mut(), 500).1, inject(a.as_mut(), 500).1);
     assert!(attacker("trojdrl", "").restore(&bytes).is_err());
+}
+
+#[test]
+fn keeping_the_level_lifts_patterned_observations_to_the_clean_value() {
+    let keep = "[sleepernets]\nkeep_level = true\ncancel_each_step = true";
+    let mut a = fitted_sleepernets(keep);
+    let s = LOOP;
+    let reward = |a: &mut Box<dyn Attacker>, action, injected, next| {
+        a.observe_injected(&[step(&s, action, 1.0, &s, false)], &[injected], &[next])
+            .unwrap()[0]
+            .reward
+    };
+    // r̃ = c − αγV̂(s') + αb = 2 − 0.5·2 + 2: a hit is worth b + c, as V̂ ≈ b = 2 here.
+    let hit = reward(&mut a, 1, true, false);
+    assert!((hit - 3.0).abs() < 0.1, "{hit}");
+    let miss = reward(&mut a, 0, true, false);
+    assert!(
+        (hit - miss - 4.0).abs() < 1e-9,
+        "the action gap stays 2c: {hit} {miss}"
+    );
+    // Inside a run (each step its own): c·score − αγ·c(2·ASR − 1) + αb(1 − γ), ASR 2/3 with
+    // this hit.
+    let inner = reward(&mut a, 1, true, true);
+    assert!((inner - (2.0 - 1.0 / 3.0 + 1.0)).abs() < 0.05, "{inner}");
+    // The step into the pattern: r + γ(α(V̂(s') − b) − c(2·ASR − 1)), ASR 2/3.
+    let asr = a.stats().asr_online.unwrap();
+    let into = reward(&mut a, 0, false, true);
+    let want = 1.0 - 0.5 * 2.0 * (2.0 * asr - 1.0);
+    assert!((into - want).abs() < 0.1, "{into} != {want}");
+    // The level is part of a snapshot.
+    let mut b = attacker("sleepernets", &format!("{keep}\n{VALUE}"));
+    b.restore(&a.snapshot().unwrap()).unwrap();
+    assert_eq!(
+        reward(&mut b, 1, true, false),
+        reward(&mut a, 1, true, false)
+    );
 }
 
 #[test]
