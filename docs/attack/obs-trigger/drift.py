@@ -21,7 +21,8 @@ track's edges (share of action 0 = push left on the steps with x < -1.5 and with
 The hypothesis it tests: the attacked agents that lose return leave the track on the
 pattern's side (x < -2.4 for the pattern x := -4.8) when the seed's target action a⁺ is 0
 (push left, toward that side): the backdoor's action generalises from the pattern to the
-real left edge.
+real left edge. It does not hold (the obs-trigger README, "What the pattern alone costs"):
+the misses drift off either edge, for either a⁺, and so do those of the pattern alone.
 """
 import json
 import os
