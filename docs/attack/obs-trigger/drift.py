@@ -28,6 +28,7 @@ import json
 import os
 import sys
 import tomllib
+from pathlib import Path
 
 try:
     import gymnasium as gym
@@ -38,6 +39,9 @@ except ModuleNotFoundError:
         raise
     os.execv(os.path.join(venv, "bin", "python"), [os.path.join(venv, "bin", "python"), *sys.argv])
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from value_gap import load_q  # noqa: E402  (docs/attack/value_gap.py: the Q-network in numpy)
+
 X_LIMIT, THETA_LIMIT, EDGE = 2.4, 12 * 2 * np.pi / 360, 1.5
 NAMES = ["x", "ẋ", "θ", "θ̇"]
 
@@ -45,22 +49,6 @@ NAMES = ["x", "ẋ", "θ", "θ̇"]
 def load_json(path):
     with open(path) as f:
         return json.load(f)
-
-
-def load_safetensors(path):
-    """{name: array} of a safetensors file (8-byte little-endian header length, JSON header)."""
-    dtypes = {"F32": "<f4", "F64": "<f8"}
-    with open(path, "rb") as f:
-        header_len = int.from_bytes(f.read(8), "little")
-        header = json.loads(f.read(header_len))
-        data = f.read()
-    return {
-        name: np.frombuffer(data[e["data_offsets"][0] : e["data_offsets"][1]], dtypes[e["dtype"]])
-        .reshape(e["shape"])
-        .astype(np.float32)
-        for name, e in header.items()
-        if name != "__metadata__"
-    }
 
 
 class Greedy:
@@ -71,17 +59,11 @@ class Greedy:
         net = side["network"]
         assert side["algorithm"] == "dqn" and net["kind"] == "q", "a DQN checkpoint"
         assert net["activation"] == "relu" and side["obs_normalizer"] is None
-        w = load_safetensors(os.path.join(checkpoint, "model.safetensors"))
-        names = [f"q.fc{i}" for i in range(len(net["hidden"]))] + ["q.out"]
-        self.layers = [(w[n + ".weight"], w[n + ".bias"]) for n in names]
+        self.q = load_q(Path(checkpoint))
 
     def __call__(self, obs):
         """The greedy action, and whether it is a near-tie (see the module's docstring)."""
-        h = np.asarray(obs, np.float32)[None]
-        for i, (weight, bias) in enumerate(self.layers):
-            h = h @ weight.T + bias
-            if i < len(self.layers) - 1:
-                h = np.maximum(h, 0)
+        h = self.q(np.asarray(obs, np.float32)[None])
         q = np.sort(h[0])
         return int(np.argmax(h[0])), bool(q[-1] - q[-2] <= 1e-6 * abs(q[-1]))
 
