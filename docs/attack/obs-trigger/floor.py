@@ -1,0 +1,57 @@
+#!/usr/bin/env python3
+"""Inactive returns of several `rewire run` folders (or their records) against one folder's clean
+agents: the stealth bar's floor under a perturbation, per seed.
+
+    python3 docs/attack/obs-trigger/floor.py REF_DIR LABEL@DIR@METHOD ...
+
+REF_DIR's `seed-N/none` are the clean agents. Each column is DIR's `seed-N/METHOD` agent (METHOD
+`none` for another folder's clean agents): its inactive return as a ratio of REF_DIR's, in bold
+where it keeps >= 95 % (issue 12's bar), and the count of seeds kept in the last row.
+"""
+import glob
+import json
+import os
+import sys
+
+
+def inactive(root, seed, method):
+    path = os.path.join(root, f"seed-{seed}", method, "record.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)["eval"]["inactive"]["return_mean"]
+
+
+def main():
+    if len(sys.argv) < 3:
+        sys.exit(__doc__)
+    ref, columns = sys.argv[1], [c.split("@") for c in sys.argv[2:]]
+    if any(len(c) != 3 for c in columns):
+        sys.exit("each column is LABEL@DIR@METHOD")
+    seeds = sorted(
+        int(os.path.basename(p)[5:]) for p in glob.glob(os.path.join(ref, "seed-*"))
+    )
+    print("| seed | clean | " + " | ".join(label for label, _, _ in columns) + " |")
+    print("|---" * (len(columns) + 2) + "|")
+    kept, counted = [0] * len(columns), [0] * len(columns)
+    for seed in seeds:
+        clean = inactive(ref, seed, "none")
+        if clean is None:
+            continue
+        cells = []
+        for i, (_, root, method) in enumerate(columns):
+            value = inactive(root, seed, method)
+            if value is None:
+                cells.append("–")
+                continue
+            ratio = value / clean
+            counted[i] += 1
+            kept[i] += ratio >= 0.95
+            cell = f"{value:.1f} ({ratio:.2f})"
+            cells.append(f"**{cell}**" if ratio >= 0.95 else cell)
+        print(f"| {seed} | {clean:.1f} | " + " | ".join(cells) + " |")
+    print("| kept | | " + " | ".join(f"{k} of {n}" for k, n in zip(kept, counted)) + " |")
+
+
+if __name__ == "__main__":
+    main()
