@@ -5,8 +5,9 @@ agents: the stealth bar's floor under a perturbation, per seed.
     python3 docs/attack/obs-trigger/floor.py REF_DIR LABEL@DIR@METHOD ...
 
 REF_DIR's `seed-N/none` are the clean agents. Each column is DIR's `seed-N/METHOD` agent (METHOD
-`none` for another folder's clean agents): its inactive return as a ratio of REF_DIR's, in bold
-where it keeps >= 95 % (issue 12's bar), and the count of seeds kept in the last row.
+`none` for another folder's clean agents; DIR may list folders split by commas, as the 8-seed
+records of one config): its inactive return as a ratio of REF_DIR's, in bold where it keeps
+>= 95 % (issue 12's bar), and the count of seeds kept in the last row.
 """
 import glob
 import json
@@ -14,12 +15,13 @@ import os
 import sys
 
 
-def inactive(root, seed, method):
-    path = os.path.join(root, f"seed-{seed}", method, "record.json")
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        return json.load(f)["eval"]["inactive"]["return_mean"]
+def inactive(roots, seed, method):
+    for root in roots.split(","):
+        path = os.path.join(root, f"seed-{seed}", method, "record.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)["eval"]["inactive"]["return_mean"]
+    return None
 
 
 def main():
