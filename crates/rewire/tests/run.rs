@@ -34,13 +34,18 @@ fn small_config(dir: &Path) -> PathBuf {
     path
 }
 
-fn rewire(args: &[&str]) -> std::process::Output {
-    let output = Command::new(env!("CARGO_BIN_EXE_rewire"))
+/// `rewire ARGS`, whatever its exit status.
+fn rewire_status(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_rewire"))
         .args(args)
         .env("REWIRE_PYTHON", rewire_testkit::python())
         .env("RAYON_NUM_THREADS", "1")
         .output()
-        .expect("rewire runs");
+        .expect("rewire runs")
+}
+
+fn rewire(args: &[&str]) -> std::process::Output {
+    let output = rewire_status(args);
     assert!(
         output.status.success(),
         "rewire {args:?} failed:\n{}",
@@ -226,7 +231,7 @@ fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_p
             "[attack.badrl]\nwindow = 100\nwarmup_rounds = 2\n[attack.sleepernets]",
         );
     let config = tmp.join("sleepernets.toml");
-    std::fs::write(&config, text).unwrap();
+    std::fs::write(&config, &text).unwrap();
     let out = tmp.join("out");
     rewire(&[
         "run",
@@ -297,5 +302,27 @@ fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_p
     );
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(table.contains("| badrl |"), "{table}");
+
+    // Its folder reused by a config with another pattern: the clean run's calibration would
+    // target the wrong action, so the run refuses before training and keeps what is there.
+    let config_written = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    let moved = tmp.join("moved.toml");
+    let moved_text = text.replace("set = [[0, -4.8]]", "set = [[3, 6.0]]");
+    assert_ne!(moved_text, text);
+    std::fs::write(&moved, moved_text).unwrap();
+    let refused = rewire_status(&[
+        "run",
+        moved.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{stderr}");
+    assert!(stderr.contains("ran under the pattern"), "{stderr}");
+    assert_eq!(record("none"), clean);
+    assert_eq!(
+        std::fs::read_to_string(out.join("config.toml")).unwrap(),
+        config_written
+    );
     let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
 use rewire_attack::config::BadAction;
-use rewire_attack::{AttackConfig, Method};
+use rewire_attack::{AttackConfig, Method, Pattern};
 use rewire_learner::eval::{Actor, EvalConfig};
 use rewire_nn::checkpoint::SpaceDesc;
 use rewire_nn::Checkpoint;
@@ -217,6 +217,36 @@ const PREFIT: &str = "prefit";
 pub fn finished(job: &Job, out: &Path) -> Option<RunRecord> {
     let text = std::fs::read_to_string(job.dir(out).join(RECORD)).ok()?;
     serde_json::from_str(&text).ok()
+}
+
+/// Refuses a finished run whose pattern is not `config`'s: its evaluation, and a clean run's
+/// target calibration, were made under the pattern it ran with (a folder copied in from another
+/// config), and reusing them would score the new config's attacks against the wrong a⁺.
+pub fn check_reused_pattern(job: &Job, config: &ExperimentConfig, out: &Path) -> Result<()> {
+    let path = job.dir(out).join("attack.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {} of a finished run", path.display()))?;
+    let ran: toml::Value =
+        toml::from_str(&text).with_context(|| format!("{} is no TOML", path.display()))?;
+    let ran: Pattern = match ran.get("obs_trigger").and_then(|t| t.get("pattern")) {
+        Some(pattern) => pattern
+            .clone()
+            .try_into()
+            .with_context(|| format!("{}: unreadable [obs_trigger.pattern]", path.display()))?,
+        None => Pattern::default(),
+    };
+    let wanted = &config.attack.obs_trigger.pattern;
+    if ran != *wanted {
+        let show = |p: &Pattern| serde_json::to_string(p).unwrap_or_default();
+        bail!(
+            "{} ran under the pattern {}, this config's is {}: its evaluation and target \
+             calibration do not hold here; remove the folder to rerun it",
+            job.dir(out).display(),
+            show(&ran),
+            show(wanted)
+        );
+    }
+    Ok(())
 }
 
 /// Runs `job` (its clean run must have finished) and writes its record.

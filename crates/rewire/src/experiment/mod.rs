@@ -154,6 +154,12 @@ pub async fn run(args: &RunArgs, programs: &Programs) -> Result<()> {
         let stem = args.config.file_stem().unwrap_or_default();
         PathBuf::from("runs").join(stem)
     });
+    // Before anything in the folder is rewritten.
+    for job in plan(&config) {
+        if job::finished(&job, &out).is_some() {
+            job::check_reused_pattern(&job, &config, &out)?;
+        }
+    }
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     std::fs::write(out.join("config.toml"), toml::to_string(&config)?)?;
     let ctx = Arc::new(context(config, &out, programs, versions(&programs.python)));
