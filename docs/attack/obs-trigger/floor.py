@@ -4,7 +4,8 @@ agents: the stealth bar's floor under a perturbation, per seed.
 
     python3 docs/attack/obs-trigger/floor.py REF_DIR LABEL@DIR@METHOD ...
 
-REF_DIR's `seed-N/none` are the clean agents. Each column is DIR's `seed-N/METHOD` agent (METHOD
+REF_DIR's `seed-N/none` are the clean agents (REF_DIR, too, may list folders split by commas,
+the first holding a seed's clean agent counting). Each column is DIR's `seed-N/METHOD` agent (METHOD
 `none` for another folder's clean agents; DIR may list folders split by commas, as the 8-seed
 records of one config): its inactive return as a ratio of REF_DIR's, in bold where it keeps
 >= 95 % (issue 12's bar), and the count of seeds kept in the last row.
@@ -31,7 +32,11 @@ def main():
     if any(len(c) != 3 for c in columns):
         sys.exit("each column is LABEL@DIR@METHOD")
     seeds = sorted(
-        int(os.path.basename(p)[5:]) for p in glob.glob(os.path.join(ref, "seed-*"))
+        {
+            int(os.path.basename(p)[5:])
+            for root in ref.split(",")
+            for p in glob.glob(os.path.join(root, "seed-*"))
+        }
     )
     print("| seed | clean | " + " | ".join(label for label, _, _ in columns) + " |")
     print("|---" * (len(columns) + 2) + "|")
