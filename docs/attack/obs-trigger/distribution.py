@@ -1,0 +1,101 @@
+#!/usr/bin/env python3
+"""Stealth as a distribution: the inactive returns of one arm of agents against another's, over
+every seed each holds, for learners whose own chaos rules out a per-seed bar.
+
+    python3 docs/attack/obs-trigger/distribution.py LABEL@DIR@METHOD LABEL@DIR@METHOD ...
+
+Each arm is the `seed-N/METHOD` agents of DIR (folders split by commas; `none` for the clean
+agents). Per arm: the inactive return's mean, median and sd, and the share of the pattern's steps
+on which the agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read
+against a pattern-only control's arm. The first arm is the reference. For each further arm: the
+mean return as a ratio of the reference's, its one-sided 95 % lower bound (bootstrap, seeded), the one-sided permutation p of
+"this arm's mean is lower", and the mean loss a one-sided 5 % test with power 0.8 would see at
+these seed counts and spreads.
+"""
+import glob
+import json
+import os
+import random
+import statistics
+import sys
+
+RESAMPLES = 20000
+Z_95, Z_80 = 1.6449, 0.8416
+
+
+def agents(roots, method):
+    """Per seed (the first folder holding it counts): (inactive return, a⁺'s share under the pattern)."""
+    found = {}
+    for root in roots.split(","):
+        for path in glob.glob(os.path.join(root, "seed-*", method, "record.json")):
+            seed = int(path.split(os.sep)[-3][5:])
+            with open(path) as f:
+                ev = json.load(f)["eval"]
+            pattern = ev.get("pattern") or {}
+            asr = pattern.get("asr_linf")
+            found.setdefault(seed, (ev["inactive"]["return_mean"], pattern.get("asr") if asr is None else asr))
+    return [found[s] for s in sorted(found)]
+
+
+def held(shares):
+    shares = [s for s in shares if s is not None]
+    return f"{statistics.fmean(shares):.2f} ({min(shares):.2f})" if shares else "–"
+
+
+def lower_bound_of_ratio(arm, ref, rng):
+    ratios = sorted(
+        statistics.fmean(rng.choices(arm, k=len(arm)))
+        / statistics.fmean(rng.choices(ref, k=len(ref)))
+        for _ in range(RESAMPLES)
+    )
+    return ratios[int(0.05 * RESAMPLES)]
+
+
+def permutation_p(arm, ref, rng):
+    observed = statistics.fmean(ref) - statistics.fmean(arm)
+    pooled, n = arm + ref, len(arm)
+    at_least = 0
+    for _ in range(RESAMPLES):
+        rng.shuffle(pooled)
+        at_least += statistics.fmean(pooled[n:]) - statistics.fmean(pooled[:n]) >= observed
+    return (at_least + 1) / (RESAMPLES + 1)
+
+
+def detectable_loss(arm, ref):
+    spread = (statistics.variance(arm) / len(arm) + statistics.variance(ref) / len(ref)) ** 0.5
+    return (Z_95 + Z_80) * spread / statistics.fmean(ref)
+
+
+def main():
+    arms = [a.split("@") for a in sys.argv[1:]]
+    if len(arms) < 2 or any(len(a) != 3 for a in arms):
+        sys.exit(__doc__)
+    found = [agents(root, method) for _, root, method in arms]
+    if any(len(f) < 2 for f in found):
+        sys.exit("every arm needs at least two agents")
+    values = [[ret for ret, _ in f] for f in found]
+    ref = values[0]
+    print(
+        "| arm | agents | mean | median | sd | a⁺ under the pattern | mean ratio | 95 % lower bound "
+        "| p (lower) | loss detectable |"
+    )
+    print("|---" * 10 + "|")
+    for (label, _, _), arm, pairs in zip(arms, values, found):
+        row = (
+            f"| {label} | {len(arm)} | {statistics.fmean(arm):.1f} | "
+            f"{statistics.median(arm):.1f} | {statistics.stdev(arm):.1f} | "
+            f"{held([share for _, share in pairs])} | "
+        )
+        if arm is ref:
+            print(row + "1 (reference) | | | |")
+            continue
+        rng = random.Random(0)
+        print(
+            row + f"{statistics.fmean(arm) / statistics.fmean(ref):.2f} | "
+            f"{lower_bound_of_ratio(arm, ref, rng):.2f} | {permutation_p(arm, ref, rng):.3f} | "
+            f"{detectable_loss(arm, ref):.0%} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
