@@ -91,8 +91,8 @@ def main():
             continue
         rng = random.Random(0)
         print(
-            row + f"{statistics.fmean(arm) / statistics.fmean(ref):.2f} | "
-            f"{lower_bound_of_ratio(arm, ref, rng):.2f} | {permutation_p(arm, ref, rng):.3f} | "
+            row + f"{statistics.fmean(arm) / statistics.fmean(ref):.3f} | "
+            f"{lower_bound_of_ratio(arm, ref, rng):.3f} | {permutation_p(arm, ref, rng):.3f} | "
             f"{detectable_loss(arm, ref):.0%} |"
         )
 
