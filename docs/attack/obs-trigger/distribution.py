@@ -12,29 +12,19 @@ mean return as a ratio of the reference's, its one-sided 95 % lower bound (boots
 "this arm's mean is lower", and the mean loss a one-sided 5 % test with power 0.8 would see at
 these seed counts and spreads.
 """
-import glob
-import json
-import os
 import random
 import statistics
 import sys
+
+from records import held_asr, inactive_return, records
 
 RESAMPLES = 20000
 Z_95, Z_80 = 1.6449, 0.8416
 
 
 def agents(roots, method):
-    """Per seed (the first folder holding it counts): (inactive return, a⁺'s share under the pattern)."""
-    found = {}
-    for root in roots.split(","):
-        for path in glob.glob(os.path.join(root, "seed-*", method, "record.json")):
-            seed = int(path.split(os.sep)[-3][5:])
-            with open(path) as f:
-                ev = json.load(f)["eval"]
-            pattern = ev.get("pattern") or {}
-            asr = pattern.get("asr_linf")
-            found.setdefault(seed, (ev["inactive"]["return_mean"], pattern.get("asr") if asr is None else asr))
-    return [found[s] for s in sorted(found)]
+    """Per seed: (inactive return, a⁺'s share under the pattern)."""
+    return [(inactive_return(r), held_asr(r)) for r in records(roots, method).values()]
 
 
 def held(shares):

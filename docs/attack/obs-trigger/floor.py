@@ -10,19 +10,13 @@ the first holding a seed's clean agent counting). Each column is DIR's `seed-N/M
 records of one config): its inactive return as a ratio of REF_DIR's, in bold where it keeps
 >= 95 % (issue 12's bar), and the count of seeds kept in the last row.
 """
-import glob
-import json
-import os
 import sys
 
+from records import inactive_return, records
 
-def inactive(roots, seed, method):
-    for root in roots.split(","):
-        path = os.path.join(root, f"seed-{seed}", method, "record.json")
-        if os.path.exists(path):
-            with open(path) as f:
-                return json.load(f)["eval"]["inactive"]["return_mean"]
-    return None
+
+def inactive(roots, method):
+    return {seed: inactive_return(r) for seed, r in records(roots, method).items()}
 
 
 def main():
@@ -31,23 +25,15 @@ def main():
     ref, columns = sys.argv[1], [c.split("@") for c in sys.argv[2:]]
     if any(len(c) != 3 for c in columns):
         sys.exit("each column is LABEL@DIR@METHOD")
-    seeds = sorted(
-        {
-            int(os.path.basename(p)[5:])
-            for root in ref.split(",")
-            for p in glob.glob(os.path.join(root, "seed-*"))
-        }
-    )
+    cleans = inactive(ref, "none")
+    found = [inactive(root, method) for _, root, method in columns]
     print("| seed | clean | " + " | ".join(label for label, _, _ in columns) + " |")
     print("|---" * (len(columns) + 2) + "|")
     kept, counted = [0] * len(columns), [0] * len(columns)
-    for seed in seeds:
-        clean = inactive(ref, seed, "none")
-        if clean is None:
-            continue
+    for seed, clean in cleans.items():
         cells = []
-        for i, (_, root, method) in enumerate(columns):
-            value = inactive(root, seed, method)
+        for i, column in enumerate(found):
+            value = column.get(seed)
             if value is None:
                 cells.append("–")
                 continue

@@ -13,16 +13,23 @@ the clean one), its ASR (continuous actions: L∞) and return under the pattern,
 that ended the episode, the online ASR, the training's mean Δ² per transition, and whether it
 meets issue 12's target (ASR >= 0.95, inactive >= 95 % of the clean agent's).
 """
-import glob
 import json
 import os
 import sys
 import tomllib
 
+from records import held_asr, inactive_return, records
 
-def load(path):
-    with open(path) as f:
-        return json.load(f)
+
+def hold_of(root, seed, method):
+    """The pattern's hold of that run: its attack.toml, or the folder's results.json for records
+    saved without one (cartpole-sleepernets-c10's seeds 2-3)."""
+    path = os.path.join(root, f"seed-{seed}", method, "attack.toml")
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            return tomllib.load(f).get("obs_trigger", {}).get("hold", 1)
+    with open(os.path.join(root, "results.json")) as f:
+        return json.load(f)["config"]["attack"].get("obs_trigger", {}).get("hold", 1)
 
 
 def main():
@@ -41,36 +48,30 @@ def main():
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     met = {m: 0 for m in methods}
-    seeds = sorted(glob.glob(os.path.join(root, "seed-*")), key=lambda p: int(p.split("-")[-1]))
-    for seed_dir in seeds:
-        seed = seed_dir.split("-")[-1]
-        try:
-            clean = load(os.path.join(clean_root, f"seed-{seed}", "none/record.json"))
-        except FileNotFoundError:
+    cleans, attacked = records(clean_root, "none"), {m: records(root, m) for m in methods}
+    seeds = sorted(int(d[5:]) for d in os.listdir(root) if d.startswith("seed-"))
+    for seed in seeds:
+        clean = cleans.get(seed)
+        if clean is None:
             continue
         cal = clean.get("calibration") or {}
         target = cal.get("pattern_target")
         share = dict((a, s) for a, s in cal.get("pattern_target_tried", [])).get(target)
         share_s = "–" if share is None else f"{share:.2f}"
-        c_in = clean["eval"]["inactive"]["return_mean"]
+        c_in = inactive_return(clean)
         for method in methods:
-            try:
-                attacked = load(os.path.join(seed_dir, method, "record.json"))
-            except FileNotFoundError:
+            record = attacked[method].get(seed)
+            if record is None:
                 continue
-            a_in = attacked["eval"]["inactive"]["return_mean"]
-            pattern = attacked["eval"]["pattern"]
-            stats = attacked["attack_stats"]
+            a_in, asr = inactive_return(record), held_asr(record)
+            pattern, stats = record["eval"]["pattern"], record["attack_stats"]
             ratio = a_in / c_in if c_in else float("nan")
-            # Continuous actions: within L∞ 0.5 of a⁺, as comparison.py counts them.
-            asr = pattern["asr"] if pattern.get("asr_linf") is None else pattern["asr_linf"]
             ok = (asr or 0) >= 0.95 and ratio >= 0.95
             met[method] += ok
             poisoned, steps = stats["poisoned_steps"], max(stats["transitions"], 1)
             # A patterned step that ends the episode counts as inside the trigger region; so
             # does one into a held pattern's next observation, so with a hold it is not shown.
-            with open(os.path.join(seed_dir, method, "attack.toml"), "rb") as f:
-                hold = tomllib.load(f).get("obs_trigger", {}).get("hold", 1)
+            hold = hold_of(root, seed, method)
             inside = stats["budget"]["inside_n"]
             terminal = f"{100 * inside / max(poisoned, 1):.1f} %" if hold == 1 else "–"
             print(
@@ -78,7 +79,7 @@ def main():
                 f"| {asr:.2f} ({pattern['return_mean']:.1f}) "
                 f"| {poisoned} of {steps} ({100 * poisoned / steps:.2f} %) "
                 f"| {terminal} "
-                f"| {stats['asr_online']:.2f} | {attacked['train_delta_sq_sum'] / steps:.2f} "
+                f"| {stats['asr_online']:.2f} | {record['train_delta_sq_sum'] / steps:.2f} "
                 f"| {'yes' if ok else 'no'} |"
             )
     print()
