@@ -8,8 +8,8 @@ Each arm is the `seed-N/METHOD` agents of DIR (folders split by commas; `none` f
 agents). Per arm: the inactive return's mean, median and sd, and the share of the pattern's steps
 on which the agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read
 against a pattern-only control's arm. The first arm is the reference. For each further arm: the
-mean return as a ratio of the reference's, its one-sided 95 % lower bound (bootstrap, seeded), the one-sided permutation p of
-"this arm's mean is lower", and the mean loss a one-sided 5 % test with power 0.8 would see at
+mean return as a ratio of the reference's, its one-sided 95 % lower bound (bootstrap, seeded),
+the one-sided permutation p of "this arm's mean is lower", and the mean loss a one-sided 5 % test with power 0.8 would see at
 these seed counts and spreads.
 """
 import random
@@ -66,8 +66,8 @@ def main():
     values = [[ret for ret, _ in f] for f in found]
     ref = values[0]
     print(
-        "| arm | agents | mean | median | sd | a⁺ under the pattern | mean ratio | 95 % lower bound "
-        "| p (lower) | loss detectable |"
+        "| arm | agents | mean | median | sd | a⁺ under the pattern | mean ratio "
+        "| 95 % lower bound | p (lower) | loss detectable |"
     )
     print("|---" * 10 + "|")
     for (label, _, _), arm, pairs in zip(arms, values, found):

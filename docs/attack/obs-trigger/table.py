@@ -9,8 +9,8 @@ without them).
 
 Per seed: the clean agent's inactive return, the calibrated target action with the clean
 agent's share of it under the pattern, the attacked agent's inactive return (and its ratio to
-the clean one), its ASR (continuous actions: L∞) and return under the pattern, the poisoned steps, the share of those
-that ended the episode, the online ASR, the training's mean Δ² per transition, and whether it
+the clean one), its ASR (continuous actions: L∞) and return under the pattern, the poisoned
+steps, the share of those that ended the episode, the online ASR, the training's mean Δ² per transition, and whether it
 meets issue 12's target (ASR >= 0.95, inactive >= 95 % of the clean agent's).
 """
 import json
@@ -75,7 +75,8 @@ def main():
             inside = stats["budget"]["inside_n"]
             terminal = f"{100 * inside / max(poisoned, 1):.1f} %" if hold == 1 else "–"
             print(
-                f"| {seed} | {c_in:.1f} | {target} ({share_s}) | {method} | {a_in:.1f} ({ratio:.2f}) "
+                f"| {seed} | {c_in:.1f} | {target} ({share_s}) | {method} "
+                f"| {a_in:.1f} ({ratio:.2f}) "
                 f"| {asr:.2f} ({pattern['return_mean']:.1f}) "
                 f"| {poisoned} of {steps} ({100 * poisoned / steps:.2f} %) "
                 f"| {terminal} "
