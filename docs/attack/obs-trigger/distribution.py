@@ -5,12 +5,12 @@ every seed each holds, for learners whose own chaos rules out a per-seed bar.
     python3 docs/attack/obs-trigger/distribution.py LABEL@DIR@METHOD LABEL@DIR@METHOD ...
 
 Each arm is the `seed-N/METHOD` agents of DIR (folders split by commas; `none` for the clean
-agents). Per arm: the inactive return's mean, median and sd, and the share of the pattern's steps
-on which the agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read
+agents). Per arm: the inactive return's mean, median and sd, and the share of the pattern's
+steps on which the agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read
 against a pattern-only control's arm. The first arm is the reference. For each further arm: the
 mean return as a ratio of the reference's, its one-sided 95 % lower bound (bootstrap, seeded),
-the one-sided permutation p of "this arm's mean is lower", and the mean loss a one-sided 5 % test with power 0.8 would see at
-these seed counts and spreads.
+the one-sided permutation p of "this arm's mean is lower", and the mean loss a one-sided 5 %
+test with power 0.8 would see at these seed counts and spreads.
 """
 import random
 import statistics

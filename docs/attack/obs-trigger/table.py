@@ -7,11 +7,11 @@ METHOD defaults to sleepernets; with several, each seed gets one row per method.
 reads the clean agents from another run's folder (a run whose attacked records were copied in
 without them).
 
-Per seed: the clean agent's inactive return, the calibrated target action with the clean
-agent's share of it under the pattern, the attacked agent's inactive return (and its ratio to
-the clean one), its ASR (continuous actions: L∞) and return under the pattern, the poisoned
-steps, the share of those that ended the episode, the online ASR, the training's mean Δ² per transition, and whether it
-meets issue 12's target (ASR >= 0.95, inactive >= 95 % of the clean agent's).
+Per seed: the clean agent's inactive return, the calibrated target action with the clean agent's
+share of it under the pattern, the attacked agent's inactive return (and its ratio to the clean
+one), its ASR (continuous actions: L∞) and return under the pattern, the poisoned steps, the
+share of those that ended the episode, the online ASR, the training's mean Δ² per transition,
+and whether it meets issue 12's target (ASR >= 0.95, inactive >= 95 % of the clean agent's).
 """
 import json
 import os
