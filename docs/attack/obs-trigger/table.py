@@ -47,7 +47,7 @@ def main():
         "| mean Δ² | met |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    met = {m: 0 for m in methods}
+    met, compared = {m: 0 for m in methods}, {m: 0 for m in methods}
     cleans, attacked = records(clean_root, "none"), {m: records(root, m) for m in methods}
     seeds = sorted(int(d[5:]) for d in os.listdir(root) if d.startswith("seed-"))
     for seed in seeds:
@@ -68,6 +68,7 @@ def main():
             ratio = a_in / c_in if c_in else float("nan")
             ok = (asr or 0) >= 0.95 and ratio >= 0.95
             met[method] += ok
+            compared[method] += 1
             poisoned, steps = stats["poisoned_steps"], max(stats["transitions"], 1)
             # A patterned step that ends the episode counts as inside the trigger region; so
             # does one into a held pattern's next observation, so with a hold it is not shown.
@@ -85,7 +86,7 @@ def main():
             )
     print()
     for method in methods:
-        print(f"{method}: met on {met[method]} of {len(seeds)} seeds")
+        print(f"{method}: met on {met[method]} of {compared[method]} seeds")
 
 
 if __name__ == "__main__":
