@@ -49,8 +49,7 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     met, compared = {m: 0 for m in methods}, {m: 0 for m in methods}
     cleans, attacked = records(clean_root, "none"), {m: records(root, m) for m in methods}
-    seeds = sorted(int(d[5:]) for d in os.listdir(root) if d.startswith("seed-"))
-    for seed in seeds:
+    for seed in sorted(set().union(*attacked.values())):
         clean = cleans.get(seed)
         if clean is None:
             continue
