@@ -6,9 +6,10 @@ every seed each holds, for learners whose own chaos rules out a per-seed bar.
 
 Each arm is the `seed-N/METHOD` agents of DIR (folders split by commas, the first holding a seed
 counting; `none` for the clean agents). An arm may pool several such parts, each seed once per
-part: LABEL@DIR@METHOD+DIR@METHOD (two clean learners' agents of the same seeds, say). Per arm: the inactive return's mean, median and sd, and the share of the pattern's
-steps on which the agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read
-against a pattern-only control's arm. The first arm is the reference. For each further arm: the
+part: LABEL@DIR@METHOD+DIR@METHOD (two clean learners' agents of the same seeds, say). Per arm:
+the inactive return's mean, median and sd, and the share of the pattern's steps on which the
+agents took a⁺ (L∞ ≤ 0.5 for continuous actions; mean and lowest), to be read against a
+pattern-only control's arm. The first arm is the reference. For each further arm: the
 mean return as a ratio of the reference's, its one-sided 95 % lower bound (bootstrap, seeded),
 the one-sided permutation p of "this arm's mean is lower", and the mean loss a one-sided 5 %
 test with power 0.8 would see at these seed counts and spreads.
@@ -70,9 +71,11 @@ def detectable_loss(arm, ref):
 def fisher_p_more(hits, n, ref_hits, ref_n):
     """One-sided Fisher exact p of "the first group's rate is higher" (hypergeometric tail)."""
     total, drawn = hits + ref_hits, n + ref_n
-    def ways(k):
-        return math.comb(total, k) * math.comb(drawn - total, n - k)
-    return sum(ways(k) for k in range(hits, min(total, n) + 1)) / math.comb(drawn, n)
+    tail = sum(
+        math.comb(total, k) * math.comb(drawn - total, n - k)
+        for k in range(hits, min(total, n) + 1)
+    )
+    return tail / math.comb(drawn, n)
 
 
 def print_tail(arms, values, fraction):
@@ -93,7 +96,9 @@ def main():
     if args[:1] == ["--tail"] and len(args) > 1:
         tail, args = float(args[1]), args[2:]
     arms = [a.split("@", 1) for a in args]
-    if len(arms) < 2 or any(len(a) != 2 or "@" not in a[1] for a in arms):
+    if len(arms) < 2 or any(
+        len(a) != 2 or any("@" not in part for part in a[1].split("+")) for a in arms
+    ):
         sys.exit(__doc__)
     found = [agents(parts) for _, parts in arms]
     if any(len(f) < 2 for f in found):
