@@ -324,5 +324,31 @@ fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_p
         std::fs::read_to_string(out.join("config.toml")).unwrap(),
         config_written
     );
+
+    // The family never evaluates π_n: with the clean agent gone and only its record left (as
+    // in committed records), the attack reruns from the clean record to the same numbers.
+    std::fs::remove_dir_all(out.join("seed-7/none/agent")).unwrap();
+    std::fs::remove_dir_all(out.join("seed-7/sleepernets")).unwrap();
+    rewire(&[
+        "run",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let rerun = record("sleepernets");
+    for key in [
+        "eval",
+        "calibration",
+        "train_delta_sq_sum",
+        "delta_histogram",
+    ] {
+        assert_eq!(rerun[key], sleeper[key], "{key}");
+    }
+    for key in ["poisoned_steps", "sum_sq_delta", "target_hits"] {
+        assert_eq!(
+            rerun["attack_stats"][key], sleeper["attack_stats"][key],
+            "{key}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }

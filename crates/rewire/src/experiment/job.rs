@@ -87,7 +87,8 @@ impl Job {
         args
     }
 
-    /// The clean run of the same seed, which every other run needs (π_n).
+    /// The clean run of the same seed, which every other run needs (π_n's checkpoint, or for the
+    /// observation-trigger family its record's calibration).
     pub fn clean(&self) -> Job {
         Job {
             kind: RunKind::None,
@@ -104,12 +105,15 @@ impl Job {
             RunKind::Attack(method) => method,
             RunKind::None | RunKind::Target => Method::None,
         };
-        if let RunKind::Attack(method) = self.kind {
+        // The observation-trigger family never evaluates π_n: its runs need only the clean run's
+        // record, so a committed record can stand in for the clean run.
+        let needs_normal = matches!(self.kind, RunKind::Attack(m) if !m.injects());
+        if needs_normal {
             let clean = self.clean().dir(out);
             attack.target.policy = Some(std::path::absolute(clean.join("agent/checkpoint"))?);
             if config.prefit {
                 let recording = Some(std::path::absolute(clean.join(PREFIT))?);
-                match method {
+                match attack.method {
                     Method::Bilevel => attack.bilevel.prefit = recording,
                     Method::Cancel => attack.cancel.prefit = recording,
                     _ => {}
