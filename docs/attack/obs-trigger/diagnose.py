@@ -43,13 +43,15 @@ def metrics(run_dir):
 
 
 def agent_runs(root, method):
-    """(seed, agent, run folder) of each finished run, the clean agent before the attacked one."""
+    """(seed, agent, run folder) of each finished run with its agent's files (not a clean run
+    copied in from committed records), the clean agent before the attacked one."""
     for seed_dir in sorted(
         (d for d in os.listdir(root) if d.startswith("seed-")), key=lambda d: int(d[5:])
     ):
         for agent in ["none", method]:
             run = os.path.join(root, seed_dir, agent)
-            if os.path.exists(os.path.join(run, "record.json")):
+            files = [os.path.join(run, "record.json"), os.path.join(run, "agent", "metrics.jsonl")]
+            if all(os.path.exists(f) for f in files):
                 yield seed_dir[5:], agent, run
 
 
