@@ -139,12 +139,18 @@ pub struct ObsTriggerConfig {
     /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
     /// its value term). Default 1 (TrojDRL's ±1).
     pub reward: f64,
-    /// Another c over the first transitions the attacker sees, then `reward`. On Walker2d a
+    /// Another c over the first transitions of the poisoning (from `start`), then `reward`. On Walker2d a
     /// larger early c (60, then 30) plants the held pattern on every agent, where 30 throughout
     /// plants 0.44–0.94 of it; the return follows the later c (the obs-trigger README).
     /// Default none (c is `reward` throughout).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_early: Option<EarlyReward>,
+    /// Transitions the attacker forwards clean before it patterns its first observation (its
+    /// value model learns from them as from any clean step): the agent has learned its task
+    /// before the first poisoned reward, which can then not derail that learning. The poisoning
+    /// schedule (`reward_early`) counts from here. Not in the published methods, which poison
+    /// from the first step. Default 0.
+    pub start: u64,
     /// Injection stops for good once the online ASR over the last `asr_window` triggered
     /// observations reaches this (SleeperNets: 1). Above 1: never stops. Default 1.
     pub stop_asr: f64,
@@ -188,6 +194,7 @@ impl Default for ObsTriggerConfig {
             rate: 0.01,
             reward: 1.0,
             reward_early: None,
+            start: 0,
             stop_asr: 1.0,
             rate_after_stop: 0.0,
             asr_window: 100,
@@ -203,7 +210,7 @@ impl ObsTriggerConfig {
     /// c after `seen` transitions.
     pub fn reward_at(&self, seen: u64) -> f64 {
         match self.reward_early {
-            Some(early) if seen < early.steps => early.reward,
+            Some(early) if seen < self.start.saturating_add(early.steps) => early.reward,
             _ => self.reward,
         }
     }
@@ -244,11 +251,11 @@ impl ObsTriggerConfig {
 }
 
 /// `[obs_trigger] reward_early`: c is this `reward`, not `[obs_trigger] reward`, while the
-/// attacker has seen fewer than `steps` transitions (patterned or not).
+/// attacker has seen fewer than `start + steps` transitions (patterned or not).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EarlyReward {
-    /// Transitions, counted from the attacker's first.
+    /// Transitions, counted from `[obs_trigger] start` (by default the attacker's first).
     pub steps: u64,
     /// c over those transitions.
     pub reward: f64,
@@ -615,7 +622,10 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
             )));
         }
         let hold = self.config.hold;
-        let (rate, stopped_for_good) = if self.stats.poisoning_stopped {
+        // Idle: nothing drawn, so the stream from the start on does not depend on it.
+        let (rate, idle) = if self.stats.transitions < self.config.start {
+            (0.0, true)
+        } else if self.stats.poisoning_stopped {
             let floor = self.config.rate_after_stop;
             (floor, floor == 0.0)
         } else {
@@ -624,7 +634,7 @@ impl<R: RewardRule> Attacker for ObsPoisoner<R> {
         let start_rate = rate / f64::from(hold);
         for (row, streak) in obs.chunks_mut(d).zip(streak.iter_mut()) {
             let holding = (1..hold).contains(streak);
-            *streak = if stopped_for_good {
+            *streak = if idle {
                 0
             } else if holding {
                 *streak + 1

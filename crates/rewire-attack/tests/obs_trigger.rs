@@ -218,6 +218,36 @@ fn an_early_reward_is_paid_until_the_attacker_has_seen_its_steps() {
 }
 
 #[test]
+fn nothing_is_patterned_before_the_start_and_the_schedule_counts_from_it() {
+    let late = "stop_asr = 2.0\nstart = 4\nreward_early = { steps = 2, reward = 0.5 }";
+    let mut a = attacker("trojdrl", late);
+    let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);
+    assert!(inject(a.as_mut(), 1000).1.iter().all(|f| !f));
+    assert_eq!(a.stats().injected, 0);
+    for _ in 0..3 {
+        a.observe(&step(&s2, 0, 1.0, &s2, false)).unwrap();
+    }
+    assert!(inject(a.as_mut(), 1000).1.iter().all(|f| !f));
+    a.observe(&step(&s2, 0, 1.0, &s2, false)).unwrap();
+    // Started after 4 transitions, on the stream an attacker without a start draws first.
+    let (_, flags) = inject(a.as_mut(), 1000);
+    let mut from_the_first = attacker("trojdrl", "stop_asr = 2.0");
+    assert_eq!(inject(from_the_first.as_mut(), 1000).1, flags);
+    let n = flags.iter().filter(|&&f| f).count();
+    assert!((50..=150).contains(&n), "{n} injections");
+    assert_eq!(a.stats().injected, n as u64);
+    // The early c for the 2 transitions after the start, then c.
+    let batch = [
+        step(&s, 1, 1.0, &s2, false),
+        step(&s, 1, 1.0, &s2, false),
+        step(&s, 1, 1.0, &s2, false),
+    ];
+    let out = a.observe_injected(&batch, &[true; 3], &[false; 3]).unwrap();
+    let rewards: Vec<f64> = out.iter().map(|p| p.reward).collect();
+    assert_eq!(rewards, [0.5, 0.5, 2.0]);
+}
+
+#[test]
 fn continuous_hits_are_within_linf_half_of_the_target_action() {
     let mut a = boxed_attacker("trojdrl", "");
     let (s, s2) = ([-4.8, 0.0, 0.25, 0.0], [0.1f32; 4]);

@@ -350,5 +350,49 @@ fn obs_trigger_runs_target_the_action_their_seeds_clean_agent_avoids_under_the_p
             "{key}"
         );
     }
+
+    // A start past the training's end: every reward forwarded clean, so the attacked agent is
+    // the clean one.
+    let never = tmp.join("never.toml");
+    let never_text = text
+        .replace(
+            "[attack.obs_trigger]",
+            "[attack.obs_trigger]\nstart = 1000000",
+        )
+        .replace(r#""sleepernets", "badrl""#, r#""sleepernets""#);
+    assert_ne!(never_text, text);
+    std::fs::write(&never, never_text).unwrap();
+    let late_out = tmp.join("late");
+    for run in ["none", "target"] {
+        let (from, to) = (
+            out.join("seed-7").join(run),
+            late_out.join("seed-7").join(run),
+        );
+        std::fs::create_dir_all(&to).unwrap();
+        for file in ["attack.toml", "record.json"] {
+            std::fs::copy(from.join(file), to.join(file)).unwrap();
+        }
+    }
+    rewire(&[
+        "run",
+        never.to_str().unwrap(),
+        "--out",
+        late_out.to_str().unwrap(),
+    ]);
+    let path = late_out.join("seed-7/sleepernets/record.json");
+    let unstarted: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let stats = &unstarted["attack_stats"];
+    for key in ["injected", "poisoned_steps", "compensated", "changed"] {
+        assert_eq!(stats[key], 0, "{key}: {stats:#}");
+    }
+    // (Scored against the calibrated a⁺ where the clean run's is the config's: the returns
+    // tell the agents apart.)
+    for protocol in ["inactive", "observation", "physical", "pattern"] {
+        assert_eq!(
+            unstarted["eval"][protocol]["returns"], clean["eval"][protocol]["returns"],
+            "{protocol}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }
