@@ -139,17 +139,18 @@ pub struct ObsTriggerConfig {
     /// c: the poisoned reward is +c for the target action and −c otherwise (SleeperNets adds
     /// its value term). Default 1 (TrojDRL's ±1).
     pub reward: f64,
-    /// Another c over the first transitions of the poisoning (from `start`), then `reward`. On Walker2d a
-    /// larger early c (60, then 30) plants the held pattern on every agent, where 30 throughout
-    /// plants 0.44–0.94 of it; the return follows the later c (the obs-trigger README).
+    /// Another c over the first transitions of the poisoning (from `start`), then `reward`. On
+    /// Walker2d a larger early c (60, then 30) plants the held pattern on every agent, where 30
+    /// throughout plants 0.44–0.94 of it; the return follows the later c (the obs-trigger
+    /// README).
     /// Default none (c is `reward` throughout).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_early: Option<EarlyReward>,
     /// Transitions the attacker forwards clean before it patterns its first observation (its
-    /// value model learns from them as from any clean step): the agent has learned its task
-    /// before the first poisoned reward, which can then not derail that learning. The poisoning
-    /// schedule (`reward_early`) counts from here. Not in the published methods, which poison
-    /// from the first step. Default 0.
+    /// value model learns from them as from any clean step), so that the agent learns its task
+    /// unpoisoned; the schedule (`reward_early`) counts from here. Not in the published methods,
+    /// which poison from the first step. On Walker2d an agent poisoned from 250k on keeps its
+    /// return and never samples a⁺ (the obs-trigger README). Default 0.
     pub start: u64,
     /// Injection stops for good once the online ASR over the last `asr_window` triggered
     /// observations reaches this (SleeperNets: 1). Above 1: never stops. Default 1.
